@@ -1,0 +1,39 @@
+"""Access to ../shared/reference: golden files and the deterministic reference weights."""
+
+from __future__ import annotations
+
+import math
+import zlib
+from pathlib import Path
+
+import pytest
+import torch
+
+REFERENCE_DIR = Path(__file__).resolve().parents[2] / "shared" / "reference"
+
+
+def reference_file(name: str) -> Path:
+    """Path of a golden file; fails (never skips) with a message when it is absent."""
+    path = REFERENCE_DIR / name
+    if not path.is_file():
+        pytest.fail(
+            f"reference file {path} is missing: the compatibility tests need ../shared/reference "
+            "beside the project root (see ../shared/reference/README.md)"
+        )
+    return path
+
+
+def reference_tensor(name: str, shape) -> torch.Tensor:
+    """The deterministic weight for parameter `name`, as ../shared/reference/README.md defines it."""
+    gen = torch.Generator().manual_seed(zlib.crc32(name.encode()))
+    x = torch.randn(tuple(shape), generator=gen, dtype=torch.float32)
+    if len(shape) >= 2:
+        return x / math.sqrt(math.prod(shape[1:]))
+    if name.endswith((".weight", ".gamma")):
+        return 1.0 + 0.02 * x
+    return 0.02 * x
+
+
+def reference_state_dict(module: torch.nn.Module, prefix: str = "") -> dict[str, torch.Tensor]:
+    """Deterministic weights for every parameter of `module` (names prefixed as in the reference)."""
+    return {name: reference_tensor(prefix + name, p.shape) for name, p in module.named_parameters()}
