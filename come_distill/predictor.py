@@ -1,0 +1,219 @@
+"""The Co-Me confidence predictor: patch features of one segment -> one raw score per patch.
+
+Parameter names match the reference Co-Me predictor (``GlobalAttentionConfidence``), so its
+``checkpoint.pth`` loads strictly and :meth:`ConfidencePredictor.to_come` writes files the
+reference runtime reads.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+COME_LOSS_NAMES = {"ranking": "pairwise-rank", "mse": "mse"}
+"""Project loss name -> the ``loss_function`` value the reference runtime understands."""
+
+COME_TARGETS = {"depth": "Distill_DepthConf", "point": "Distill_PointConf", "min": "Distill_Intersect"}
+"""Project confidence target -> the reference ``train_target`` name."""
+
+
+def expp1(scores: Tensor) -> Tensor:
+    """The reference ``expp1`` activation, 1 + exp(x): raw scores -> positive Co-Me confidence."""
+    return scores.exp() + 1.0
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention with a fused qkv projection (names as the reference block)."""
+
+    def __init__(self, dim: int, num_heads: int) -> None:
+        super().__init__()
+        if dim % num_heads:
+            raise ValueError(f"latent dim {dim} is not divisible by num_heads {num_heads}")
+        self.num_heads = num_heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """[B, N, d] -> [B, N, d]."""
+        b, n, d = x.shape
+        q, k, v = self.qkv(x).reshape(b, n, 3, self.num_heads, d // self.num_heads).permute(2, 0, 3, 1, 4)
+        return self.proj(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, n, d))
+
+
+class Mlp(nn.Module):
+    """Two-layer GELU feed-forward network."""
+
+    def __init__(self, dim: int, hidden: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """[..., d] -> [..., d]."""
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block without layer scale (LayerNorm eps 1e-5, biased qkv)."""
+
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim)
+        self.attn = Attention(dim, num_heads)
+        self.norm2 = nn.LayerNorm(dim)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio))
+
+    def forward(self, x: Tensor) -> Tensor:
+        """[B, N, d] -> [B, N, d]."""
+        x = x + self.attn(self.norm1(x))
+        return x + self.mlp(self.norm2(x))
+
+
+class ConfidencePredictor(nn.Module):
+    """proj1 -> one global attention block over all S*h*w tokens -> per-frame conv head."""
+
+    def __init__(
+        self,
+        in_dim: int,
+        latent_dim: int = 128,
+        mlp_ratio: float = 2.0,
+        num_heads: int = 1,
+        kernel_size: int = 3,
+        num_registers: int = 0,
+    ) -> None:
+        super().__init__()
+        if kernel_size % 2 != 1:
+            raise ValueError(f"kernel_size must be odd to keep the patch grid, got {kernel_size}")
+        if num_registers < 0:
+            raise ValueError(f"num_registers must be >= 0, got {num_registers}")
+        self.config = dict(
+            in_dim=in_dim,
+            latent_dim=latent_dim,
+            mlp_ratio=mlp_ratio,
+            num_heads=num_heads,
+            kernel_size=kernel_size,
+            num_registers=num_registers,
+        )
+        d, pad = latent_dim, kernel_size // 2
+        self.proj1 = nn.Linear(in_dim, d)
+        self.block = Block(d, num_heads, mlp_ratio)
+        self.proj2 = nn.Sequential(
+            nn.Conv2d(d, d, kernel_size, padding=pad, padding_mode="reflect"),
+            nn.GELU(),
+            nn.Conv2d(d, 1, kernel_size, padding=pad, padding_mode="reflect"),
+        )
+        # Zero-initialised like the reference, so a fresh predictor matches it exactly.
+        self.register_token = nn.Parameter(torch.zeros(1, num_registers, d)) if num_registers else None
+
+    def forward(self, features: Tensor) -> Tensor:
+        """[B, S, h, w, C] features (any float dtype) -> [B, S, h, w] raw scores, higher = more confident."""
+        b, s, h, w, c = features.shape
+        x = self.proj1(features.to(self.proj1.weight.dtype).reshape(b, s * h * w, c))
+        if self.register_token is not None:
+            x = torch.cat([self.register_token.expand(b, -1, -1), x], dim=1)
+        x = self.block(x)[:, self.config["num_registers"] :]
+        x = x.reshape(b * s, h, w, -1).permute(0, 3, 1, 2)
+        return self.proj2(x).reshape(b, s, h, w)
+
+    @classmethod
+    def from_state_dict(cls, state_dict: Mapping[str, Tensor], source: str = "state dict", **kwargs) -> ConfidencePredictor:
+        """Build a float32 predictor from ``kwargs`` and load ``state_dict`` strictly, with a clear error."""
+        model = cls(**kwargs)
+        expected = {k: v.shape for k, v in model.state_dict().items()}
+        missing = sorted(expected.keys() - state_dict.keys())
+        extra = sorted(state_dict.keys() - expected.keys())
+        wrong = [
+            f"{k}: {tuple(state_dict[k].shape)} != {tuple(shape)}"
+            for k, shape in expected.items()
+            if k in state_dict and state_dict[k].shape != shape
+        ]
+        if missing or extra or wrong:
+            raise ValueError(
+                f"{source} does not match ConfidencePredictor({kwargs}): "
+                f"missing keys {missing}, unexpected keys {extra}, wrong shapes {wrong}"
+            )
+        model.load_state_dict({k: v.float() for k, v in state_dict.items()}, strict=True)
+        return model
+
+    @classmethod
+    def from_come(cls, path: str | Path) -> ConfidencePredictor:
+        """Load a reference Co-Me predictor (its directory, or its checkpoint.pth beside config.json)."""
+        weights, config_path = come_files(path)
+        config = json.loads(config_path.read_text())
+        dims = config.get("predictor_dims")
+        if not (isinstance(dims, list) and len(dims) == 3 and dims[2] == 1):
+            raise ValueError(f"{config_path}: predictor_dims must be [in_dim, latent_dim, 1], got {dims!r}")
+        state_dict = torch.load(weights, map_location="cpu", weights_only=True)
+        if not isinstance(state_dict, Mapping):
+            raise ValueError(f"{weights} is not a state dict (found {type(state_dict).__name__})")
+        return cls.from_state_dict(
+            state_dict,
+            source=str(weights),
+            in_dim=dims[0],
+            latent_dim=dims[1],
+            num_registers=config.get("predictor_num_register", 0),
+        )
+
+    def to_come(
+        self,
+        directory: str | Path,
+        *,
+        layer: int | None,
+        loss: str,
+        target: str | None = "depth",
+        image_size: tuple[int, int] | list[int] | None = None,
+        segment_length: int | None = None,
+        lr: float | None = None,
+        weight_decay: float | None = None,
+        max_steps: int | None = None,
+    ) -> Path:
+        """Write ``checkpoint.pth`` (bfloat16) + ``config.json`` for the reference Co-Me runtime; returns the directory.
+
+        The runtime reads predictor_dims, predictor_active, predictor_num_register and loss_function;
+        the other fields record the training run (null where unknown; inject_block_idx = layer - 1).
+        """
+        fixed = {"mlp_ratio": 2.0, "num_heads": 1, "kernel_size": 3}
+        changed = {k: self.config[k] for k, v in fixed.items() if self.config[k] != v}
+        if changed:
+            raise ValueError(f"the Co-Me format cannot express {changed}; it fixes {fixed}")
+        if loss not in COME_LOSS_NAMES:
+            raise ValueError(f"the Co-Me runtime knows the losses {sorted(COME_LOSS_NAMES)}, not {loss!r}")
+        kind = None if target is None else target.removesuffix("_conf")
+        if kind is not None and kind not in COME_TARGETS:
+            raise ValueError(f"the Co-Me format knows the targets {sorted(COME_TARGETS)}, not {target!r}")
+        config = {
+            "train_target": None if kind is None else COME_TARGETS[kind],
+            "learning_rate": lr,
+            "weight_decay": weight_decay,
+            "inject_block_idx": None if layer is None else layer - 1,
+            "predictor_dims": [self.config["in_dim"], self.config["latent_dim"], 1],
+            "predictor_active": "expp1",
+            "predictor_num_register": self.config["num_registers"],
+            "num_step": max_steps,
+            "segment_length": segment_length,
+            "infer_size": None if image_size is None else list(image_size),
+            "loss_function": COME_LOSS_NAMES[loss],
+        }
+        out = Path(directory)
+        out.mkdir(parents=True, exist_ok=True)
+        state = {k: v.detach().to("cpu", torch.bfloat16).contiguous() for k, v in self.state_dict().items()}
+        torch.save(state, out / "checkpoint.pth")
+        (out / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+        return out
+
+
+def come_files(path: str | Path) -> tuple[Path, Path]:
+    """(checkpoint.pth, config.json) of a Co-Me predictor given its directory or its weights file."""
+    path = Path(path)
+    weights = path / "checkpoint.pth" if path.is_dir() else path
+    config = weights.parent / "config.json"
+    for needed in (weights, config):
+        if not needed.is_file():
+            raise FileNotFoundError(f"{needed} not found: a Co-Me predictor is checkpoint.pth + config.json")
+    return weights, config
