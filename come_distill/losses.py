@@ -1,0 +1,99 @@
+"""Distillation losses on raw scores, as a registry of named choices (an ablation is one config key).
+
+Every loss takes ``scores`` and ``targets`` of the same shape, ``[B, S, h, w]`` or ``[B, N]``:
+one row per segment, all of its patches compared with each other.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+Loss = Callable[..., Tensor]
+LOSSES: dict[str, Loss] = {}
+
+
+def register_loss(name: str) -> Callable[[Loss], Loss]:
+    """Decorator adding a loss ``fn(scores, targets, **options)`` to :data:`LOSSES` under ``name``."""
+
+    def add(fn: Loss) -> Loss:
+        if name in LOSSES:
+            raise ValueError(f"loss {name!r} is already registered")
+        LOSSES[name] = fn
+        return fn
+
+    return add
+
+
+def get_loss(name: str, **options) -> Callable[[Tensor, Tensor], Tensor]:
+    """The registered loss ``name`` with its ``options`` bound; unknown names and options fail here."""
+    if name not in LOSSES:
+        raise KeyError(f"unknown loss {name!r}; registered losses: {sorted(LOSSES)}")
+    fn = LOSSES[name]
+    inspect.signature(fn).bind(None, None, **options)  # a misspelt option fails now, not mid-training
+    return functools.partial(fn, **options)
+
+
+def sample_ordered_pairs(
+    targets: Tensor, num_pairs: int, generator: torch.Generator | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Per row of ``targets`` [B, N], ``num_pairs`` index pairs (hi, lo) drawn uniformly among pairs with targets[hi] > targets[lo].
+
+    Returns ``hi``, ``lo`` [B, K] (int64) and ``valid`` [B] (False where a row has no such pair,
+    i.e. all its targets tie; its indices are then arbitrary).
+
+    Why uniform: sort the row ascending, values v_0 <= ... <= v_{N-1}, and let lo_r be the number of
+    values strictly below v_r. The ordered pairs are exactly the (r, s) with s < lo_r, and there are
+    P = sum_r lo_r of them. With C_r = lo_0 + ... + lo_r, the map u -> (r, s), r = the first index with
+    C_r > u, s = u - C_{r-1}, is a bijection from {0, ..., P-1} onto them; so a uniform integer u
+    gives a uniform pair, with no rejection and no loop. u is a uniform 62-bit integer modulo P,
+    whose bias is below P / 2**62 (< 1e-9 for any real segment).
+    """
+    b, n = targets.shape
+    order = targets.argsort(dim=1, stable=True)
+    ranked = targets.gather(1, order).contiguous()
+    below = torch.searchsorted(ranked, ranked, side="left")  # lo_r
+    cum = below.cumsum(dim=1)
+    total = cum[:, -1:]
+    device = generator.device if generator is not None else targets.device
+    u = torch.randint(0, 2**62, (b, num_pairs), generator=generator, device=device).to(targets.device)
+    u = u % total.clamp_min(1)
+    r = torch.searchsorted(cum, u, side="right").clamp_max(n - 1)
+    s = u - (cum.gather(1, r) - below.gather(1, r))
+    return order.gather(1, r), order.gather(1, s), total[:, 0] > 0
+
+
+@register_loss("ranking")
+def ranking_loss(
+    scores: Tensor, targets: Tensor, num_pairs: int = 32768, generator: torch.Generator | None = None
+) -> Tensor:
+    """Pairwise logistic ranking loss (Burges et al. 2005): mean softplus(score_lo - score_hi) over sampled ordered pairs.
+
+    Segments whose targets all tie contribute nothing; if no segment has a pair the loss is 0
+    with a zero (not NaN) gradient.
+    """
+    scores, targets = scores.flatten(1), targets.flatten(1)
+    hi, lo, valid = sample_ordered_pairs(targets, num_pairs, generator)
+    per_segment = F.softplus(scores.gather(1, lo) - scores.gather(1, hi)).mean(dim=1)
+    return (per_segment * valid).sum() / valid.sum().clamp_min(1)
+
+
+def _standardise(x: Tensor, eps: float) -> Tensor:
+    """Per row: (x - mean) / (std + eps), population std, so a constant row maps to zeros."""
+    return (x - x.mean(dim=1, keepdim=True)) / (x.std(dim=1, correction=0, keepdim=True) + eps)
+
+
+@register_loss("mse")
+def mse_loss(scores: Tensor, targets: Tensor, eps: float = 1e-3) -> Tensor:
+    """z-normalised MSE: scores and targets each standardised per segment, then mean squared error.
+
+    Matches the reference Co-Me "mse" loss (eps 1e-3 added to the std), except that the std is the
+    population one, so a one-patch segment gives 0 instead of NaN.
+    """
+    scores, targets = scores.flatten(1), targets.flatten(1)
+    return F.mse_loss(_standardise(scores, eps), _standardise(targets.to(scores.dtype), eps))
