@@ -1,0 +1,78 @@
+"""torchmetrics Metrics: merge-mask IoU against the teacher at each merge ratio, and per-segment Spearman."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+from torchmetrics import Metric
+from torchmetrics.functional import spearman_corrcoef
+from torchmetrics.utilities import dim_zero_cat
+
+from .masks import MERGE_RATIOS, iou, merge_mask
+
+Z_95 = 1.959963984540054
+"""Two-sided 95% quantile of the standard normal distribution."""
+
+
+class MergeMaskIoU(Metric):
+    """Per-segment IoU of the predicted and the teacher merge masks for each ratio p, mean and 95% CI over segments.
+
+    ``compute()`` returns ``iou@{p}`` (mean over segments), ``iou@{p}_ci_low`` / ``_ci_high``
+    (normal approximation: mean ± 1.96 · std / sqrt(n), sample std; zero width when n = 1) and
+    ``iou_mean`` (the mean over p of ``iou@{p}``).
+    """
+
+    is_differentiable = False
+    higher_is_better = True
+    full_state_update = False
+
+    def __init__(self, ratios: tuple[float, ...] = MERGE_RATIOS, group: tuple[int, int] = (3, 3), **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.ratios = tuple(ratios)
+        self.group = tuple(group)
+        self.add_state("ious", default=[], dist_reduce_fx="cat")
+
+    def update(self, pred_scores: Tensor, target_conf: Tensor) -> None:
+        """Add the segments of a batch: predicted scores and teacher confidence, [B, S, h, w] each."""
+        rows = [iou(merge_mask(pred_scores, p, self.group), merge_mask(target_conf, p, self.group)) for p in self.ratios]
+        self.ious.append(torch.stack(rows, dim=1))
+
+    def compute(self) -> dict[str, Tensor]:
+        """Mean, CI bounds per ratio and the mean over ratios."""
+        ious = dim_zero_cat(self.ious)  # [n, len(ratios)]
+        n = ious.shape[0]
+        mean = ious.mean(dim=0)
+        half = Z_95 * ious.std(dim=0) / math.sqrt(n) if n > 1 else torch.zeros_like(mean)
+        out: dict[str, Tensor] = {}
+        for i, p in enumerate(self.ratios):
+            out[f"iou@{p:g}"] = mean[i]
+            out[f"iou@{p:g}_ci_low"] = mean[i] - half[i]
+            out[f"iou@{p:g}_ci_high"] = mean[i] + half[i]
+        out["iou_mean"] = mean.mean()
+        return out
+
+
+class SegmentSpearman(Metric):
+    """Spearman rank correlation between scores and targets within each segment, averaged over segments.
+
+    A segment whose scores or targets are constant counts as 0 (torchmetrics' convention, with a warning).
+    """
+
+    is_differentiable = False
+    higher_is_better = True
+    full_state_update = False
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.add_state("rho", default=[], dist_reduce_fx="cat")
+
+    def update(self, preds: Tensor, target: Tensor) -> None:
+        """Add the segments of a batch, [B, ...] each (one row per segment)."""
+        rho = spearman_corrcoef(preds.flatten(1).T.float(), target.flatten(1).T.float())
+        self.rho.append(rho.reshape(-1))
+
+    def compute(self) -> Tensor:
+        """Mean per-segment Spearman correlation."""
+        return dim_zero_cat(self.rho).mean()
