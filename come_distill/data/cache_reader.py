@@ -1,0 +1,287 @@
+"""Reads `come-cache/1` caches: manifest checks, shard verification and a DDP-aware segment stream."""
+
+from __future__ import annotations
+
+import io
+import json
+import random
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import h5py
+import numpy as np
+import torch
+import webdataset as wds
+from torch.utils.data import IterableDataset, get_worker_info
+
+from .cache_format import (
+    CacheError,
+    CorruptShardError,
+    confidence_field,
+    feature_field,
+    read_manifest,
+    sha256_file,
+)
+
+__all__ = ["Cache", "ShardRecord", "SegmentStream", "read_shard"]
+
+
+@dataclass(frozen=True)
+class ShardRecord:
+    """One finished shard as the manifest lists it."""
+
+    split: str
+    path: Path
+    samples: int
+    bytes: int
+    sha256: str
+
+
+class Cache:
+    """A cache directory opened for reading: its manifest, shards and the checks a reader needs."""
+
+    def __init__(self, root: Path | str) -> None:
+        self.root = Path(root)
+        self.manifest = read_manifest(self.root)
+        m = self.manifest
+        self.layers: list[int] = list(m["layers"])
+        self.targets: list[str] = list(m["targets"])
+        self.feature_dim: int = int(m["feature_dim"])
+        self.grid: tuple[int, int] = tuple(m["grid"])
+        self.image_size: tuple[int, int] = tuple(m["image_size"])
+        self.segment_length: int = int(m["segment_length"])
+        self.format: str = m["format"]
+        self.backbone: dict[str, Any] = m["backbone"]
+        if not m.get("complete", False):
+            warnings.warn(
+                f"cache {self.root} is incomplete (its build was interrupted or is still running); "
+                "only its finished shards are read. Re-run the same come-cache command to finish it.",
+                stacklevel=2,
+            )
+
+    @property
+    def splits(self) -> dict[str, int]:
+        """Samples per split, for the splits that have any."""
+        return {s: self.num_samples(s) for s in self.manifest["splits"] if self.num_samples(s)}
+
+    def shards(self, split: str) -> list[ShardRecord]:
+        """Finished shards of `split` in manifest order (empty when the split has none)."""
+        content = self.manifest["splits"].get(split, {"shards": []})
+        return [
+            ShardRecord(split, self.root / s["name"], int(s["samples"]), int(s["bytes"]), s["sha256"])
+            for s in content["shards"]
+        ]
+
+    def num_samples(self, split: str) -> int:
+        """Number of segments in `split`."""
+        return sum(s.samples for s in self.shards(split))
+
+    def check_layer(self, layer: int | None) -> int:
+        """Resolve the layer to read: `None` means the only cached layer; a missing one lists what is there."""
+        if layer is None:
+            if len(self.layers) != 1:
+                raise CacheError(f"cache {self.root} holds layers {self.layers}; choose one with data.layer")
+            return self.layers[0]
+        if layer not in self.layers:
+            raise CacheError(f"cache {self.root} has no layer {layer}; it holds layers {self.layers}")
+        return layer
+
+    def check_target(self, target: str) -> str:
+        """A target the cache lacks is an error that lists the ones it has."""
+        if target not in self.targets:
+            raise CacheError(f"cache {self.root} has no target {target!r}; it holds targets {self.targets}")
+        return target
+
+    def check_split(self, split: str) -> list[ShardRecord]:
+        """Shards of a split that must not be empty."""
+        shards = self.shards(split)
+        if not shards or not any(s.samples for s in shards):
+            raise CacheError(
+                f"split {split!r} of cache {self.root} has no segments (splits with data: {self.splits}); "
+                "rebuild the cache with other split fractions or environments, or pick another split"
+            )
+        return shards
+
+    @staticmethod
+    def verify(shard: ShardRecord) -> None:
+        """Raise `CorruptShardError` when the shard's file is missing or its size or sha256 differ."""
+        if not shard.path.is_file():
+            raise CorruptShardError(f"shard {shard.path} listed in the manifest is missing; rebuild the cache")
+        size = shard.path.stat().st_size
+        if size != shard.bytes:
+            raise CorruptShardError(f"shard {shard.path} has {size} bytes, the manifest says {shard.bytes}")
+        digest = sha256_file(shard.path)
+        if digest != shard.sha256:
+            raise CorruptShardError(
+                f"shard {shard.path} is corrupt: sha256 {digest[:12]}... differs from the manifest's "
+                f"{shard.sha256[:12]}...; delete it and its manifest entry and re-run come-cache, or skip it "
+                "with data.skip_corrupt=true"
+            )
+
+    def verify_all(self) -> list[tuple[ShardRecord, str]]:
+        """Every bad shard of every split with the reason."""
+        bad = []
+        for split in self.manifest["splits"]:
+            for shard in self.shards(split):
+                try:
+                    self.verify(shard)
+                except CorruptShardError as err:
+                    bad.append((shard, str(err)))
+        return bad
+
+
+def _decode_npy(data: bytes) -> np.ndarray:
+    return np.load(io.BytesIO(data), allow_pickle=False)
+
+
+def read_shard(path: Path, fmt: str, fields: tuple[str, ...]) -> Iterator[dict[str, Any]]:
+    """Samples of one shard with the asked fields (arrays, and `meta` as a dict) plus `__key__`."""
+    if fmt == "h5":
+        with h5py.File(path, "r") as h5:
+            missing = [f for f in fields if f not in h5]
+            if missing:
+                raise CacheError(f"shard {path} lacks fields {missing}")
+            keys = h5["__key__"].asstr()[:]
+            for i, key in enumerate(keys):
+                sample = {"__key__": key}
+                for f in fields:
+                    value = h5[f][i]
+                    sample[f] = json.loads(value) if f == "meta" else np.asarray(value)
+                yield sample
+        return
+    wanted = {f"{f}.json" if f == "meta" else f"{f}.npy" for f in fields}
+    ds = wds.WebDataset(
+        [str(path)], shardshuffle=False, nodesplitter=None, workersplitter=None, empty_check=False,
+        select_files=lambda name: name.split(".", 1)[-1] in wanted,
+    )
+    for raw in ds:
+        sample = {"__key__": raw["__key__"]}
+        for f in fields:
+            name = f"{f}.json" if f == "meta" else f"{f}.npy"
+            if name not in raw:
+                raise CacheError(f"sample {raw['__key__']} in shard {path} lacks field {name}")
+            sample[f] = json.loads(raw[name]) if f == "meta" else _decode_npy(raw[name])
+        yield sample
+
+
+def _rank_and_world() -> tuple[int, int]:
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+class SegmentStream(IterableDataset):
+    """Segments of one split as tensors, split across DDP ranks and DataLoader workers without overlap.
+
+    With enough shards every consumer reads whole shards (shuffled per epoch when `shuffle`); otherwise
+    every consumer reads all shards and keeps every n-th sample. Each shard is verified against the
+    manifest the first time a process opens it; a corrupt one is an error, or skipped with a warning
+    when `skip_corrupt`. `repeat` makes the stream endless (training with `max_steps`).
+    """
+
+    def __init__(
+        self,
+        cache: Cache,
+        split: str,
+        layer: int,
+        target: str,
+        shuffle: bool = False,
+        repeat: bool = False,
+        shuffle_buffer: int = 64,
+        seed: int = 0,
+        with_thumbs: bool = False,
+        verify: bool = True,
+        skip_corrupt: bool = False,
+    ) -> None:
+        self.cache, self.split = cache, split
+        self.shards = cache.check_split(split)
+        self.layer, self.target = cache.check_layer(layer), cache.check_target(target)
+        self.shuffle, self.repeat, self.shuffle_buffer, self.seed = shuffle, repeat, shuffle_buffer, seed
+        self.fields = (feature_field(self.layer), confidence_field(self.target), "meta") + (
+            ("thumb",) if with_thumbs else ()
+        )
+        self.verify, self.skip_corrupt = verify, skip_corrupt
+        self.epoch = 0
+        self._verified: set[Path] = set()
+
+    def set_epoch(self, epoch: int) -> None:
+        """Reshuffle shards and samples differently in each epoch (Lightning calls this)."""
+        self.epoch = epoch
+
+    def _consumer(self) -> tuple[int, int]:
+        rank, world = _rank_and_world()
+        info = get_worker_info()
+        worker, workers = (info.id, info.num_workers) if info else (0, 1)
+        return rank * workers + worker, world * workers
+
+    def _check(self, shard: ShardRecord) -> bool:
+        if not self.verify or shard.path in self._verified:
+            return True
+        try:
+            Cache.verify(shard)
+        except CorruptShardError as err:
+            if not self.skip_corrupt:
+                raise
+            warnings.warn(f"skipping corrupt shard: {err}", stacklevel=2)
+            return False
+        self._verified.add(shard.path)
+        return True
+
+    def _samples(self, epoch: int) -> Iterator[dict[str, Any]]:
+        consumer, consumers = self._consumer()
+        shards = list(self.shards)
+        if self.shuffle:
+            random.Random(self.seed * 100003 + epoch).shuffle(shards)
+        whole_shards = len(shards) >= consumers
+        if whole_shards:
+            shards = shards[consumer::consumers]
+        index = 0
+        for shard in shards:
+            if not self._check(shard):
+                continue
+            for sample in read_shard(shard.path, self.cache.format, self.fields):
+                index += 1
+                if whole_shards or (index - 1) % consumers == consumer:
+                    yield sample
+
+    def _to_tensors(self, sample: dict[str, Any]) -> dict[str, Any]:
+        target = sample[confidence_field(self.target)]
+        if not np.isfinite(target).all():
+            raise CacheError(
+                f"segment {sample['__key__']} of cache {self.cache.root} has non-finite {self.target} "
+                "confidence; rebuild the cache (come-cache skips such segments)"
+            )
+        item = {
+            "key": sample["__key__"],
+            "features": torch.from_numpy(sample[feature_field(self.layer)]),
+            "target": torch.from_numpy(target),
+        }
+        if "thumb" in sample:
+            item["thumb"] = torch.from_numpy(sample["thumb"])
+        return item
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        epoch = self.epoch
+        while True:
+            stream = self._samples(epoch)
+            if self.shuffle:
+                rng = random.Random(self.seed * 7919 + epoch * 31 + self._consumer()[0])
+                stream = _buffered_shuffle(stream, self.shuffle_buffer, rng)
+            for sample in stream:
+                yield self._to_tensors(sample)
+            if not self.repeat:
+                return
+            epoch += 1
+
+
+def _buffered_shuffle(stream: Iterator[Any], size: int, rng: random.Random) -> Iterator[Any]:
+    """Shuffle a stream through a buffer of `size` items (webdataset's strategy, seeded)."""
+    buffer: list[Any] = []
+    for item in stream:
+        buffer.append(item)
+        if len(buffer) >= size:
+            yield buffer.pop(rng.randrange(len(buffer)))
+    rng.shuffle(buffer)
+    yield from buffer

@@ -1,0 +1,386 @@
+"""Writes `come-cache/1` shards (webdataset tar or HDF5) and keeps the manifest valid after every shard."""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import io
+import json
+import os
+import re
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator
+
+import h5py
+import numpy as np
+import webdataset as wds
+
+from .cache_format import (
+    FEATURE_DTYPES,
+    FORMATS,
+    MANIFEST,
+    SCHEMA,
+    SPLITS,
+    CacheError,
+    confidence_field,
+    feature_field,
+    read_manifest,
+    settings_diff,
+    settings_of,
+    sha256_file,
+    shard_name,
+    write_json_atomic,
+)
+
+__all__ = ["CacheWriter", "CacheSettingsError", "CacheWriteError", "merge_rank_manifests"]
+
+
+class CacheSettingsError(CacheError):
+    """An existing cache was built with other settings than this run."""
+
+
+class CacheWriteError(OSError):
+    """A shard could not be written; the cache stays valid up to the last finished shard."""
+
+
+class _TarShard:
+    """One webdataset tar being written under a temporary name."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._file = open(path, "wb")
+        # A fixed mtime makes the bytes depend on the content only.
+        self._tar = wds.TarWriter(self._file, mtime=1.0)
+
+    def add(self, key: str, fields: dict[str, Any]) -> None:
+        sample: dict[str, Any] = {"__key__": key}
+        for name, value in fields.items():
+            if isinstance(value, np.ndarray):
+                buf = io.BytesIO()
+                np.save(buf, value, allow_pickle=False)
+                sample[f"{name}.npy"] = buf.getvalue()
+            else:
+                sample[f"{name}.json"] = json.dumps(value, sort_keys=True).encode()
+        self._tar.write(sample)
+
+    def close(self) -> None:
+        self._tar.close()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+
+    def abort(self) -> None:
+        try:
+            self._file.close()
+        finally:
+            self.path.unlink(missing_ok=True)
+
+
+class _H5Shard:
+    """One HDF5 shard: every field a dataset stacked over samples, plus `__key__` and `meta`."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._h5 = h5py.File(path, "w", track_order=True)
+        self._h5.attrs["schema"] = SCHEMA
+        self._n = 0
+
+    def add(self, key: str, fields: dict[str, Any]) -> None:
+        if self._n == 0:
+            text = h5py.string_dtype()
+            self._h5.create_dataset("__key__", shape=(0,), maxshape=(None,), dtype=text, chunks=(64,))
+            for name, value in fields.items():
+                if isinstance(value, np.ndarray):
+                    self._h5.create_dataset(
+                        name, shape=(0, *value.shape), maxshape=(None, *value.shape),
+                        dtype=value.dtype, chunks=(1, *value.shape),
+                    )
+                else:
+                    self._h5.create_dataset(name, shape=(0,), maxshape=(None,), dtype=text, chunks=(64,))
+        n = self._n
+        for name in ("__key__", *fields):
+            self._h5[name].resize(n + 1, axis=0)
+        self._h5["__key__"][n] = key
+        for name, value in fields.items():
+            self._h5[name][n] = value if isinstance(value, np.ndarray) else json.dumps(value, sort_keys=True)
+        self._n += 1
+
+    def close(self) -> None:
+        self._h5.flush()
+        self._h5.close()
+        with open(self.path, "rb+") as f:
+            os.fsync(f.fileno())
+
+    def abort(self) -> None:
+        try:
+            self._h5.close()
+        finally:
+            self.path.unlink(missing_ok=True)
+
+
+_SHARD_TYPES = {"wds": _TarShard, "h5": _H5Shard}
+
+
+class CacheWriter:
+    """Takes segments as they come, rolls shards by a byte budget, publishes the manifest after each shard.
+
+    `header` holds the manifest's settings (backbone, layers, feature_dim, patch_size, image_size, grid,
+    targets, feature_dtype, segment_length, frame_step, format, source). Opening an existing cache with
+    the same settings resumes it: `done` lists the segments already in finished shards, and temporary or
+    unlisted shard files of an interrupted run are removed. Other settings are refused.
+    """
+
+    def __init__(
+        self,
+        root: Path | str,
+        header: dict[str, Any],
+        shard_bytes: int = 1 << 30,
+        rank: int = 0,
+        world_size: int = 1,
+        tool_version: str = "",
+    ) -> None:
+        self.root = Path(root)
+        self.header = dict(header)
+        self.fmt = header["format"]
+        if self.fmt not in FORMATS:
+            raise CacheError(f"unknown shard format {self.fmt!r}; choose one of {sorted(FORMATS)}")
+        if header["feature_dtype"] not in FEATURE_DTYPES:
+            raise CacheError(f"unknown feature dtype {header['feature_dtype']!r}; choose one of {FEATURE_DTYPES}")
+        if shard_bytes <= 0:
+            raise CacheError(f"shard size must be positive, got {shard_bytes} bytes")
+        self.shard_bytes = shard_bytes
+        self.rank, self.world_size = rank, world_size
+        self.tool_version = tool_version
+        self._fields = self._expected_fields()
+        self.root.mkdir(parents=True, exist_ok=True)
+
+        self._own_name = MANIFEST if world_size == 1 else f"manifest.rank{rank:03d}.json"
+        self._state = self._load_or_start()
+        self.done: set[str] = self._keys_in_all_manifests()
+        self._open: dict[str, tuple[Any, int, int, list[str]]] = {}
+        self._closed = False
+        self._remove_leftovers()
+
+    # ---- public ------------------------------------------------------------------------------------
+
+    def write(self, split: str, key: str, features: dict[int, np.ndarray], confidence: dict[str, np.ndarray],
+              thumb: np.ndarray, meta: dict[str, Any]) -> None:
+        """Append one segment to the open shard of `split`; closes the shard when it reaches the budget."""
+        if split not in SPLITS:
+            raise CacheError(f"unknown split {split!r}; the splits are {SPLITS}")
+        if key in self.done:
+            raise CacheError(f"segment {key} is already in the cache; a segment is written once")
+        if "." in key:
+            raise CacheError(f"segment key {key!r} contains '.', which webdataset reads as a field separator")
+        fields = self._sample_fields(key, features, confidence, thumb, meta)
+        shard, index, nbytes, keys = self._open.get(split) or self._new_shard(split)
+        try:
+            shard.add(key, fields)
+        except OSError as err:
+            self._fail(split, shard, err)
+        nbytes += sum(v.nbytes for v in fields.values() if isinstance(v, np.ndarray))
+        keys.append(key)
+        self.done.add(key)
+        self._open[split] = (shard, index, nbytes, keys)
+        if nbytes >= self.shard_bytes:
+            self._finish(split)
+
+    def skip(self, key: str, reason: str) -> None:
+        """Record a segment that could not be cached, with the reason; published with the next shard."""
+        skipped = self._state["skipped"]
+        if all(s["key"] != key for s in skipped):
+            skipped.append({"key": key, "reason": reason})
+
+    def close(self, complete: bool = False) -> dict[str, Any]:
+        """Finish every open shard; mark the build complete when all segments were handled."""
+        for split in list(self._open):
+            self._finish(split)
+        self._state["complete"] = complete
+        self._publish()
+        self._closed = True
+        return self.manifest()
+
+    def abort(self) -> None:
+        """Drop the open (unfinished) shards; the manifest keeps listing only finished ones."""
+        for shard, *_ in self._open.values():
+            shard.abort()
+        self._open.clear()
+
+    def manifest(self) -> dict[str, Any]:
+        """The manifest as last published (the merged one in distributed builds)."""
+        return read_manifest(self.root)
+
+    def __enter__(self) -> "CacheWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.abort()
+        elif not self._closed:
+            self.close(complete=False)
+
+    # ---- internals ---------------------------------------------------------------------------------
+
+    def _expected_fields(self) -> tuple[str, ...]:
+        h = self.header
+        return (*(feature_field(layer) for layer in h["layers"]), *(confidence_field(t) for t in h["targets"]))
+
+    def _sample_fields(self, key, features, confidence, thumb, meta) -> dict[str, Any]:
+        h = self.header
+        s, (gh, gw), c = h["segment_length"], h["grid"], h["feature_dim"]
+        missing = [f"layer {layer}" for layer in h["layers"] if layer not in features]
+        missing += [f"target {t}" for t in h["targets"] if t not in confidence]
+        if missing:
+            raise CacheError(f"segment {key} lacks {', '.join(missing)} that the cache declares")
+        fields: dict[str, Any] = {}
+        for layer in h["layers"]:
+            arr = np.ascontiguousarray(features[layer], dtype=h["feature_dtype"])
+            if arr.shape != (s, gh, gw, c):
+                raise CacheError(f"segment {key}: layer {layer} has shape {arr.shape}, expected {(s, gh, gw, c)}")
+            fields[feature_field(layer)] = arr
+        for target in h["targets"]:
+            arr = np.ascontiguousarray(confidence[target], dtype=np.float32)
+            if arr.shape != (s, gh, gw):
+                raise CacheError(f"segment {key}: {target} confidence has shape {arr.shape}, expected {(s, gh, gw)}")
+            if not np.isfinite(arr).all():
+                raise CacheError(f"segment {key}: {target} confidence is not finite; such segments are skipped")
+            fields[confidence_field(target)] = arr
+        thumb = np.ascontiguousarray(thumb, dtype=np.uint8)
+        if thumb.ndim != 4 or thumb.shape[0] != s or thumb.shape[-1] != 3:
+            raise CacheError(f"segment {key}: thumbnails have shape {thumb.shape}, expected [{s}, h, w, 3]")
+        fields["thumb"] = thumb
+        fields["meta"] = meta
+        return fields
+
+    def _load_or_start(self) -> dict[str, Any]:
+        merged = self.root / MANIFEST
+        if merged.is_file():
+            existing = read_manifest(self.root)
+            diffs = settings_diff(settings_of(existing), settings_of(self.header))
+            if diffs:
+                raise CacheSettingsError(
+                    f"{self.root} already holds a cache built with other settings:\n  - "
+                    + "\n  - ".join(diffs)
+                    + "\nRe-run with the same settings to resume it, or choose another --out directory."
+                )
+        own = self.root / self._own_name
+        if own.is_file():
+            state = read_manifest(self.root, self._own_name)
+        else:
+            state = {**self.header, "schema": SCHEMA, "splits": {}, "skipped": [], "complete": False}
+            if self.world_size > 1:
+                state.update(rank=self.rank, world_size=self.world_size)
+        state["tool_version"] = self.tool_version
+        return state
+
+    def _keys_in_all_manifests(self) -> set[str]:
+        keys: set[str] = set()
+        for name in self._manifest_names():
+            for split in read_manifest(self.root, name)["splits"].values():
+                for shard in split["shards"]:
+                    keys.update(shard["keys"])
+        return keys
+
+    def _manifest_names(self) -> list[str]:
+        names = sorted(p.name for p in self.root.glob("manifest.rank*.json"))
+        if self.world_size == 1 and (self.root / MANIFEST).is_file():
+            names.append(MANIFEST)
+        return names
+
+    def _listed_shards(self) -> set[str]:
+        names: set[str] = set()
+        for name in self._manifest_names():
+            for split in read_manifest(self.root, name)["splits"].values():
+                names.update(s["name"] for s in split["shards"])
+        return names
+
+    def _remove_leftovers(self) -> None:
+        """Delete this rank's temporary shards and finished-but-unlisted shards of an interrupted run."""
+        listed = self._listed_shards()
+        rank = "" if self.world_size == 1 else f"r{self.rank:03d}-"
+        ext = re.escape(FORMATS[self.fmt])
+        mine = re.compile(rf"^\.?({'|'.join(SPLITS)})-{rank}\d{{6}}{ext}(\.tmp)?$")
+        for path in self.root.iterdir():
+            if mine.match(path.name) and (path.name.endswith(".tmp") or path.name not in listed):
+                path.unlink()
+
+    def _new_shard(self, split: str) -> tuple[Any, int, int, list[str]]:
+        shards = self._state["splits"].get(split, {"shards": []})["shards"]
+        index = 1 + max((s["index"] for s in shards), default=-1)
+        final = self.root / shard_name(split, index, self.fmt, None if self.world_size == 1 else self.rank)
+        tmp = final.with_name(f".{final.name}.tmp")
+        try:
+            shard = _SHARD_TYPES[self.fmt](tmp)
+        except OSError as err:
+            raise CacheWriteError(err.errno, self._failure_message(final, err)) from err
+        return shard, index, 0, []
+
+    def _finish(self, split: str) -> None:
+        shard, index, _, keys = self._open.pop(split)
+        try:
+            shard.close()
+            final = shard.path.with_name(shard.path.name.removeprefix(".").removesuffix(".tmp"))
+            os.replace(shard.path, final)
+        except OSError as err:
+            self._fail(split, shard, err)
+        entry = {
+            "name": final.name,
+            "index": index,
+            "samples": len(keys),
+            "bytes": final.stat().st_size,
+            "sha256": sha256_file(final),
+            "keys": keys,
+        }
+        self._state["splits"].setdefault(split, {"shards": []})["shards"].append(entry)
+        self._publish()
+
+    def _fail(self, split: str, shard: Any, err: OSError) -> None:
+        """Drop the broken shard, forget its segments and re-raise with what happened and what to do."""
+        _, _, _, keys = self._open.pop(split, (None, 0, 0, []))
+        self.done.difference_update(keys)
+        shard.abort()
+        raise CacheWriteError(err.errno or errno.EIO, self._failure_message(shard.path, err)) from err
+
+    def _failure_message(self, path: Path, err: OSError) -> str:
+        finished = sum(len(s["shards"]) for s in self._state["splits"].values())
+        return (
+            f"writing shard {path.name} in {self.root} failed: {err.strerror or err}. "
+            f"The cache is intact with {finished} finished shard(s); fix the cause "
+            f"(free disk space, permissions) and re-run the same command to resume."
+        )
+
+    def _publish(self) -> None:
+        write_json_atomic(self.root / self._own_name, self._state)
+        if self.world_size > 1:
+            merge_rank_manifests(self.root)
+
+
+@contextmanager
+def _locked(root: Path) -> Iterator[None]:
+    with open(root / ".manifest.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def merge_rank_manifests(root: Path | str) -> dict[str, Any]:
+    """Combine the per-rank manifests of a distributed build into `manifest.json` (under a file lock)."""
+    root = Path(root)
+    with _locked(root):
+        parts = [read_manifest(root, p.name) for p in sorted(root.glob("manifest.rank*.json"))]
+        if not parts:
+            raise CacheError(f"{root} holds no per-rank manifests to merge")
+        merged = {k: v for k, v in parts[0].items() if k not in ("splits", "skipped", "complete", "rank")}
+        merged["splits"] = {}
+        merged["skipped"] = []
+        for part in parts:
+            for split, content in part["splits"].items():
+                merged["splits"].setdefault(split, {"shards": []})["shards"].extend(content["shards"])
+            merged["skipped"].extend(s for s in part["skipped"] if s not in merged["skipped"])
+        merged["ranks"] = len(parts)
+        merged["complete"] = all(p.get("complete") for p in parts) and len(parts) == parts[0].get("world_size", 0)
+        write_json_atomic(root / MANIFEST, merged)
+    return merged

@@ -1,0 +1,145 @@
+"""LightningDataModule over a feature cache: split, layer and target selection, augmentation, batching."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader
+
+from .cache_reader import Cache, SegmentStream
+
+__all__ = ["CacheDataModule", "SegmentAugment", "collate"]
+
+
+def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack segments into a batch: features [B,S,h,w,C], target [B,S,h,w], thumb [B,S,h',w',3]."""
+    batch: dict[str, Any] = {"key": [it["key"] for it in items]}
+    for name in ("features", "target", "thumb"):
+        if name in items[0]:
+            batch[name] = torch.stack([it[name] for it in items])
+    return batch
+
+
+@dataclass
+class SegmentAugment:
+    """The reference training augmentation, applied to a whole batch.
+
+    `crop`: keep a random contiguous window of `min_frames`..S frames (one length for the batch, so it
+    stacks); `permute`: shuffle the frame order of each segment independently.
+    """
+
+    crop: bool = True
+    permute: bool = True
+    min_frames: int = 2
+
+    def __call__(self, items: list[dict[str, Any]]) -> dict[str, Any]:
+        batch = collate(items)
+        b, s = batch["target"].shape[:2]
+        if self.crop and s > self.min_frames:
+            length = int(torch.randint(self.min_frames, s + 1, ()))
+            start = int(torch.randint(0, s - length + 1, ()))
+            batch["features"] = batch["features"][:, start : start + length]
+            batch["target"] = batch["target"][:, start : start + length]
+            s = length
+        if self.permute and s > 1:
+            order = torch.argsort(torch.rand(b, s), dim=1)
+            rows = torch.arange(b)[:, None]
+            batch["features"] = batch["features"][rows, order]
+            batch["target"] = batch["target"][rows, order]
+        return batch
+
+
+class CacheDataModule(L.LightningDataModule):
+    """Reads a `come-cache/1` directory for training (train split), validation, test and predict.
+
+    Args:
+        cache_dir: the cache directory (its manifest.json is read at once).
+        layer: encoder layer to train on; None takes the only cached layer.
+        target: confidence target (`depth`, `point` or `min`), as cached.
+        batch_size: segments per step (per process; use trainer.accumulate_grad_batches for more).
+        num_workers: DataLoader worker processes reading shards.
+        crop_segment / permute_segment / min_frames: the training augmentation (see SegmentAugment).
+        shuffle_buffer: samples held for shuffling in the training stream.
+        seed: seed of the shard and sample order.
+        verify: check each shard's sha256 against the manifest when it is first opened.
+        skip_corrupt: skip a corrupt shard with a warning instead of stopping.
+        predict_split: the split `predict` runs on.
+    """
+
+    def __init__(
+        self,
+        cache_dir: str,
+        layer: int | None = None,
+        target: str = "depth",
+        batch_size: int = 8,
+        num_workers: int = 2,
+        crop_segment: bool = True,
+        permute_segment: bool = True,
+        min_frames: int = 2,
+        shuffle_buffer: int = 64,
+        seed: int = 0,
+        verify: bool = True,
+        skip_corrupt: bool = False,
+        predict_split: str = "test",
+    ) -> None:
+        super().__init__()
+        if batch_size < 1:
+            raise ValueError(f"data.batch_size must be at least 1, got {batch_size}")
+        if min_frames < 1:
+            raise ValueError(f"data.min_frames must be at least 1, got {min_frames}")
+        # The resolved layer is logged with the model's hyper-parameters (linked by come-train).
+        self.save_hyperparameters(ignore=["layer"])
+        self.cache = Cache(Path(cache_dir))
+        self.layer = self.cache.check_layer(layer)
+        self.target = self.cache.check_target(target)
+        self.augment = SegmentAugment(crop_segment, permute_segment, min_frames)
+
+    # Values the CLI links into the model (what it was trained on travels with its checkpoint).
+    @property
+    def feature_dim(self) -> int:
+        return self.cache.feature_dim
+
+    @property
+    def image_size(self) -> list[int]:
+        return list(self.cache.image_size)
+
+    @property
+    def segment_length(self) -> int:
+        return self.cache.segment_length
+
+    @property
+    def backbone(self) -> str:
+        return str(self.cache.backbone.get("name", "unknown"))
+
+    def _stream(self, split: str, train: bool) -> SegmentStream:
+        hp = self.hparams
+        return SegmentStream(
+            self.cache, split, self.layer, self.target, shuffle=train, repeat=train,
+            shuffle_buffer=hp.shuffle_buffer, seed=hp.seed, with_thumbs=not train,
+            verify=hp.verify, skip_corrupt=hp.skip_corrupt,
+        )
+
+    def _loader(self, split: str, train: bool) -> DataLoader:
+        hp = self.hparams
+        workers = hp.num_workers
+        return DataLoader(
+            self._stream(split, train), batch_size=hp.batch_size, num_workers=workers,
+            collate_fn=self.augment if train else collate, persistent_workers=train and workers > 0,
+            pin_memory=torch.cuda.is_available(),
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", train=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", train=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", train=False)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._loader(self.hparams.predict_split, train=False)

@@ -1,0 +1,1 @@
+"""Training: the LightningModule, the prediction writer and the `come-train` command."""

@@ -1,0 +1,176 @@
+"""The LightningModule: predictor + distillation loss, merge-mask IoU and Spearman evaluation."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import lightning as L
+import torch
+from torch import Tensor
+
+from ..losses import get_loss
+from ..masks import MERGE_RATIOS, merge_mask
+from ..metrics import MergeMaskIoU, SegmentSpearman
+from ..predictor import ConfidencePredictor
+from .visualize import merge_mask_grid
+
+__all__ = ["DistillModule"]
+
+
+class DistillModule(L.LightningModule):
+    """Distils a frozen teacher's patch confidence into a `ConfidencePredictor` from cached features.
+
+    Args:
+        in_dim: feature dimension of the cached layer (linked from the data module by `come-train`).
+        latent_dim, mlp_ratio, num_heads, kernel_size, num_registers: the predictor (DESIGN.md).
+        loss: registered loss name (`ranking` or `mse`); num_pairs: ranking pairs K per segment.
+        lr, weight_decay: AdamW; the learning rate follows a cosine schedule over the run's max_steps.
+        warmup_steps: linear warm-up before the cosine decay (0 as the reference).
+        merge_ratios, group: evaluation knobs of the merge-mask IoU (no retraining needed to change).
+        init_from: start from a trained predictor (Co-Me checkpoint dir/.pth, .safetensors or .ckpt).
+        layer, target, image_size, segment_length, backbone: what the features are (linked from the
+            data module); stored in the checkpoint so an export knows where the predictor attaches.
+        log_images: frames shown in the validation image grid (0 disables it).
+    """
+
+    def __init__(
+        self,
+        in_dim: int = 1024,
+        latent_dim: int = 128,
+        mlp_ratio: float = 2.0,
+        num_heads: int = 1,
+        kernel_size: int = 3,
+        num_registers: int = 0,
+        loss: str = "ranking",
+        num_pairs: int = 32768,
+        lr: float = 1e-3,
+        weight_decay: float = 0.01,
+        max_steps: int = 2000,
+        warmup_steps: int = 0,
+        merge_ratios: tuple[float, ...] = MERGE_RATIOS,
+        group: tuple[int, int] = (3, 3),
+        init_from: str | None = None,
+        layer: int | None = None,
+        target: str = "depth",
+        image_size: list[int] | None = None,
+        segment_length: int | None = None,
+        backbone: str | None = None,
+        log_images: int = 4,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        self.predictor = ConfidencePredictor(in_dim, latent_dim, mlp_ratio, num_heads, kernel_size, num_registers)
+        if init_from:
+            self._load_initial(init_from)
+        loss_options = {"num_pairs": num_pairs} if loss == "ranking" else {}
+        self.loss_fn = get_loss(loss, **loss_options)
+        self.merge_ratios = tuple(float(p) for p in merge_ratios)
+        self.group = tuple(group)
+        self.metrics = torch.nn.ModuleDict(
+            {
+                stage: torch.nn.ModuleDict(
+                    {"iou": MergeMaskIoU(self.merge_ratios, self.group), "spearman": SegmentSpearman()}
+                )
+                for stage in ("val", "test")
+            }
+        )
+        self._grid_batch: dict[str, Tensor] | None = None
+
+    def _load_initial(self, path: str) -> None:
+        from ..export import load_predictor
+
+        loaded, _ = load_predictor(path)
+        own, theirs = self.predictor.state_dict(), loaded.state_dict()
+        mismatched = [k for k in own if k not in theirs or own[k].shape != theirs[k].shape]
+        if mismatched or set(theirs) - set(own):
+            raise ValueError(
+                f"model.init_from={path} does not fit this predictor (in_dim={self.hparams.in_dim}, "
+                f"latent_dim={self.hparams.latent_dim}): mismatched parameters {mismatched[:5]}; "
+                "match model.* to the checkpoint's dimensions"
+            )
+        self.predictor.load_state_dict(theirs)
+
+    def forward(self, features: Tensor) -> Tensor:
+        """Raw per-patch scores [B,S,h,w] from features [B,S,h,w,C]."""
+        return self.predictor(features)
+
+    def _scores_and_loss(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
+        scores = self(batch["features"])
+        return scores, self.loss_fn(scores.float(), batch["target"].float())
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
+        _, loss = self._scores_and_loss(batch)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(
+                f"training loss became {loss.item()} at step {self.global_step}; lower model.lr or check the cache"
+            )
+        batch_size = len(batch["key"])
+        self.log("train/loss", loss, prog_bar=True, batch_size=batch_size)
+        self.log("train/lr", self.trainer.optimizers[0].param_groups[0]["lr"], batch_size=batch_size)
+        return loss
+
+    def _evaluate(self, stage: str, batch: dict[str, Any], batch_idx: int) -> None:
+        scores, loss = self._scores_and_loss(batch)
+        self.log(f"{stage}/loss", loss, batch_size=len(batch["key"]), sync_dist=True)
+        metrics = self.metrics[stage]
+        metrics["iou"].update(scores.float(), batch["target"].float())
+        metrics["spearman"].update(scores.float(), batch["target"].float())
+        if stage == "val" and batch_idx == 0 and "thumb" in batch:
+            self._grid_batch = {"thumb": batch["thumb"][0], "scores": scores[0], "target": batch["target"][0]}
+
+    def _log_metrics(self, stage: str) -> dict[str, float]:
+        metrics = self.metrics[stage]
+        values = {f"{stage}/{k}": v for k, v in metrics["iou"].compute().items()}
+        values[f"{stage}/spearman"] = metrics["spearman"].compute()
+        self.log_dict(values)
+        for metric in metrics.values():
+            metric.reset()
+        return {k: float(v) for k, v in values.items()}
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        self._evaluate("val", batch, batch_idx)
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_metrics("val")
+        self._log_image_grid()
+
+    def test_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        self._evaluate("test", batch, batch_idx)
+
+    def on_test_epoch_end(self) -> None:
+        self._log_metrics("test")
+
+    def predict_step(self, batch: dict[str, Any], batch_idx: int) -> dict[str, Any]:
+        """Per-segment scores and the predicted merge mask at every merge ratio."""
+        scores = self(batch["features"]).float()
+        masks = {p: merge_mask(scores, p, self.group) for p in self.merge_ratios}
+        return {"key": batch["key"], "scores": scores, "masks": masks, "target": batch["target"].float()}
+
+    def _log_image_grid(self) -> None:
+        grid_batch, self._grid_batch = self._grid_batch, None
+        frames = self.hparams.log_images
+        experiment = getattr(self.logger, "experiment", None)
+        if grid_batch is None or frames <= 0 or not hasattr(experiment, "add_image"):
+            return
+        image = merge_mask_grid(
+            grid_batch["thumb"], grid_batch["target"], grid_batch["scores"], p=0.5, group=self.group, frames=frames
+        )
+        experiment.add_image("val/merge_masks@0.5", image, self.global_step, dataformats="HWC")
+
+    def configure_optimizers(self) -> dict[str, Any]:
+        """AdamW with linear warm-up and cosine decay to zero over the run's max_steps."""
+        hp = self.hparams
+        optimizer = torch.optim.AdamW(self.predictor.parameters(), lr=hp.lr, weight_decay=hp.weight_decay)
+        trainer_steps = self.trainer.max_steps if self.trainer is not None else -1
+        total = trainer_steps if trainer_steps and trainer_steps > 0 else hp.max_steps
+        warmup = hp.warmup_steps
+
+        def factor(step: int) -> float:
+            if step < warmup:
+                return (step + 1) / warmup
+            progress = min(1.0, (step - warmup) / max(1, total - warmup))
+            return 0.5 * (1.0 + math.cos(math.pi * progress))
+
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

@@ -1,0 +1,42 @@
+"""Pictures for the logs: the teacher's and the predictor's merge masks drawn over the frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..masks import expand_mask_to_patches, merge_mask
+
+__all__ = ["merge_mask_grid"]
+
+MERGED_TINT = np.array([255, 40, 40], dtype=np.float32)
+
+
+def _overlay(thumbs: np.ndarray, mask: Tensor) -> np.ndarray:
+    """Tint merged patches red on uint8 frames [S,H,W,3]; `mask` is the patch mask [S,h,w]."""
+    s, height, width, _ = thumbs.shape
+    up = F.interpolate(mask[:, None].float(), size=(height, width), mode="nearest")[:, 0].numpy()[..., None]
+    blended = thumbs.astype(np.float32) * (1 - 0.5 * up) + MERGED_TINT * 0.5 * up
+    return blended.clip(0, 255).astype(np.uint8)
+
+
+def merge_mask_grid(
+    thumbs: Tensor, target: Tensor, scores: Tensor, p: float = 0.5, group: tuple[int, int] = (3, 3),
+    frames: int = 4,
+) -> np.ndarray:
+    """uint8 HWC image: rows = frames, teacher mask, predictor mask; columns = the first `frames` frames.
+
+    Masks are computed over the whole segment (as the metric does) and then shown frame by frame.
+    """
+    grid = tuple(target.shape[-2:])
+    masks = [
+        expand_mask_to_patches(merge_mask(x[None].float().cpu(), p, group), grid, group)[0]
+        for x in (target, scores.detach())
+    ]
+    shown = thumbs[:frames].cpu().numpy()
+    rows = [shown] + [_overlay(shown, m[:frames]) for m in masks]
+    pad = 2
+    rows = [np.pad(r, ((0, 0), (pad, pad), (pad, pad), (0, 0)), constant_values=255) for r in rows]
+    return np.concatenate([np.concatenate(list(r), axis=1) for r in rows], axis=0)
+

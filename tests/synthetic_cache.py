@@ -1,0 +1,58 @@
+"""Caches whose targets are a known, learnable function of the features, written with the real writer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from come_distill.data.cache_writer import CacheWriter
+
+GRID = (9, 12)
+
+
+def header(fmt: str = "wds", dim: int = 16, segment_length: int = 4, layers=(4,), targets=("depth",)) -> dict:
+    """Manifest settings of a small synthetic cache."""
+    return {
+        "backbone": {"name": "synthetic", "config": {"dim": dim}, "checkpoint": None, "checkpoint_sha256": None},
+        "layers": list(layers),
+        "feature_dim": dim,
+        "patch_size": 14,
+        "image_size": [GRID[0] * 14, GRID[1] * 14],
+        "grid": list(GRID),
+        "targets": list(targets),
+        "feature_dtype": "float16",
+        "segment_length": segment_length,
+        "frame_step": 1,
+        "format": fmt,
+        "source": {"dataset": "synthetic", "root": None},
+    }
+
+
+def segment(rng: np.random.Generator, direction: np.ndarray, segment_length: int, layers, targets):
+    """Random features and a confidence that is a linear function of one feature direction.
+
+    Linear keeps the group means of a perfect ranker in the teacher's group order, so IoU can reach 1.
+    """
+    s, (h, w), c = segment_length, GRID, direction.size
+    feats = rng.standard_normal((s, h, w, c)).astype(np.float32)
+    conf = 5.0 + feats @ direction
+    features = {layer: feats.astype(np.float16) for layer in layers}
+    confidence = {t: conf.astype(np.float32) for t in targets}
+    thumb = rng.integers(0, 255, (s, h * 4, w * 4, 3), dtype=np.uint8)
+    return features, confidence, thumb
+
+
+def make_cache(root: Path, fmt: str = "wds", counts=None, dim: int = 16, segment_length: int = 4,
+               layers=(4,), targets=("depth",), shard_bytes: int = 200_000, seed: int = 0) -> Path:
+    """Write a complete cache with `counts` segments per split."""
+    counts = counts or {"train": 48, "val": 12, "test": 12}
+    rng = np.random.default_rng(seed)
+    direction = rng.standard_normal(dim).astype(np.float32) / np.sqrt(dim)
+    with CacheWriter(root, header(fmt, dim, segment_length, layers, targets), shard_bytes=shard_bytes) as w:
+        for split, n in counts.items():
+            for i in range(n):
+                f, c, t = segment(rng, direction, segment_length, layers, targets)
+                w.write(split, f"{split}env{i % 3}/Easy/P{i:03d}/{0:06d}", f, c, t, {"split": split, "i": i})
+        w.close(complete=True)
+    return Path(root)
