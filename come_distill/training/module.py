@@ -25,7 +25,8 @@ class DistillModule(L.LightningModule):
         in_dim: feature dimension of the cached layer (linked from the data module by `come-train`).
         latent_dim, mlp_ratio, num_heads, kernel_size, num_registers: the predictor (DESIGN.md).
         loss: registered loss name (`ranking` or `mse`); num_pairs: ranking pairs K per segment.
-        lr, weight_decay: AdamW; the learning rate follows a cosine schedule over the run's max_steps.
+        lr, weight_decay: AdamW; the learning rate follows a cosine schedule from lr to min_lr over the
+            run's max_steps (the reference: CosineAnnealingLR, T_max 2000, eta_min 1e-6).
         warmup_steps: linear warm-up before the cosine decay (0 as the reference).
         merge_ratios, group: evaluation knobs of the merge-mask IoU (no retraining needed to change).
         init_from: start from a trained predictor (Co-Me checkpoint dir/.pth, .safetensors or .ckpt).
@@ -46,6 +47,7 @@ class DistillModule(L.LightningModule):
         num_pairs: int = 32768,
         lr: float = 1e-3,
         weight_decay: float = 0.01,
+        min_lr: float = 1e-6,
         max_steps: int = 2000,
         warmup_steps: int = 0,
         merge_ratios: tuple[float, ...] = MERGE_RATIOS,
@@ -159,18 +161,18 @@ class DistillModule(L.LightningModule):
         experiment.add_image("val/merge_masks@0.5", image, self.global_step, dataformats="HWC")
 
     def configure_optimizers(self) -> dict[str, Any]:
-        """AdamW with linear warm-up and cosine decay to zero over the run's max_steps."""
+        """AdamW with linear warm-up and cosine decay to min_lr over the run's max_steps."""
         hp = self.hparams
         optimizer = torch.optim.AdamW(self.predictor.parameters(), lr=hp.lr, weight_decay=hp.weight_decay)
         trainer_steps = self.trainer.max_steps if self.trainer is not None else -1
         total = trainer_steps if trainer_steps and trainer_steps > 0 else hp.max_steps
-        warmup = hp.warmup_steps
+        warmup, floor = hp.warmup_steps, hp.min_lr / hp.lr
 
         def factor(step: int) -> float:
             if step < warmup:
                 return (step + 1) / warmup
             progress = min(1.0, (step - warmup) / max(1, total - warmup))
-            return 0.5 * (1.0 + math.cos(math.pi * progress))
+            return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
