@@ -89,15 +89,15 @@ class _H5Shard:
     def add(self, key: str, fields: dict[str, Any]) -> None:
         if self._n == 0:
             text = h5py.string_dtype()
-            self._h5.create_dataset("__key__", shape=(0,), maxshape=(None,), dtype=text, chunks=(64,))
+            self._h5.create_dataset("__key__", shape=(0,), maxshape=(None,), dtype=text, chunks=(64,), track_times=False)
             for name, value in fields.items():
                 if isinstance(value, np.ndarray):
                     self._h5.create_dataset(
                         name, shape=(0, *value.shape), maxshape=(None, *value.shape),
-                        dtype=value.dtype, chunks=(1, *value.shape),
+                        dtype=value.dtype, chunks=(1, *value.shape), track_times=False,
                     )
                 else:
-                    self._h5.create_dataset(name, shape=(0,), maxshape=(None,), dtype=text, chunks=(64,))
+                    self._h5.create_dataset(name, shape=(0,), maxshape=(None,), dtype=text, chunks=(64,), track_times=False)
         n = self._n
         for name in ("__key__", *fields):
             self._h5[name].resize(n + 1, axis=0)

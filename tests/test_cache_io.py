@@ -1,0 +1,217 @@
+"""Cache writer and reader: both shard formats, manifest, resume, corruption, distribution."""
+
+from __future__ import annotations
+
+import errno
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from come_distill.data.cache_format import CacheError, CorruptShardError, read_manifest
+from come_distill.data.cache_reader import Cache, SegmentStream, read_shard
+from come_distill.data.cache_writer import CacheSettingsError, CacheWriteError, CacheWriter, merge_rank_manifests
+from synthetic_cache import header, make_cache, segment
+
+FORMATS = ["wds", "h5"]
+
+
+def _samples(n, seed=0, dim=16):
+    rng = np.random.default_rng(seed)
+    direction = rng.standard_normal(dim).astype(np.float32)
+    return [(f"env/Easy/P{i:03d}/000000", *segment(rng, direction, 4, (4,), ("depth",))) for i in range(n)]
+
+
+def _write(writer, samples, split="train"):
+    for key, f, c, t in samples:
+        writer.write(split, key, f, c, t, {"frames": [key]})
+
+
+def _read_all(root, split="train", **kw):
+    cache = Cache(root)
+    return {it["key"]: it for it in SegmentStream(cache, split, 4, "depth", **kw)}
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_round_trip_keeps_every_field(tmp_path, fmt):
+    samples = _samples(7)
+    with CacheWriter(tmp_path, header(fmt), shard_bytes=80_000) as w:
+        _write(w, samples)
+        w.close(complete=True)
+    cache = Cache(tmp_path)
+    assert cache.num_samples("train") == 7 and len(cache.shards("train")) > 1
+    got = {}
+    for shard in cache.shards("train"):
+        for s in read_shard(shard.path, fmt, ("l4", "depth_conf", "thumb", "meta")):
+            got[s["__key__"]] = s
+    for key, f, c, t in samples:
+        assert got[key]["l4"].dtype == np.float16
+        np.testing.assert_array_equal(got[key]["l4"], f[4])
+        np.testing.assert_array_equal(got[key]["depth_conf"], c["depth"])
+        np.testing.assert_array_equal(got[key]["thumb"], t)
+        assert got[key]["meta"] == {"frames": [key]}
+    m = read_manifest(tmp_path)
+    assert m["schema"] == "come-cache/1" and m["complete"] is True
+    assert all(s["sha256"] and s["bytes"] > 0 for s in m["splits"]["train"]["shards"])
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_same_input_gives_same_bytes(tmp_path, fmt):
+    digests = []
+    for run in ("a", "b"):
+        with CacheWriter(tmp_path / run, header(fmt), shard_bytes=80_000) as w:
+            _write(w, _samples(5))
+        digests.append([s["sha256"] for s in read_manifest(tmp_path / run)["splits"]["train"]["shards"]])
+    assert digests[0] == digests[1]
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_manifest_lists_only_finished_shards_and_resume_completes(tmp_path, fmt):
+    samples = _samples(9)
+    w = CacheWriter(tmp_path, header(fmt), shard_bytes=80_000)
+    _write(w, samples[:5])  # at least one finished shard and one open one
+    finished = read_manifest(tmp_path)["splits"]["train"]["shards"]
+    assert finished and sum(s["samples"] for s in finished) < 5
+    assert any(p.name.endswith(".tmp") for p in tmp_path.iterdir())
+    del w  # a crash: the open shard never closes
+
+    w = CacheWriter(tmp_path, header(fmt), shard_bytes=80_000)
+    assert not any(p.name.endswith(".tmp") for p in tmp_path.iterdir())
+    done = set(w.done)
+    assert done == {k for s in finished for k in s["keys"]}
+    _write(w, [s for s in samples if s[0] not in done])
+    w.close(complete=True)
+    got = _read_all(tmp_path)
+    assert sorted(got) == sorted(s[0] for s in samples)
+
+    with pytest.raises(CacheError, match="already in the cache"):
+        CacheWriter(tmp_path, header(fmt)).write("train", samples[0][0], *samples[0][1:], {})
+
+
+def test_other_settings_are_refused_naming_the_setting(tmp_path):
+    make_cache(tmp_path, counts={"train": 2})
+    with pytest.raises(CacheSettingsError, match="feature_dtype: cache has 'float16', this run asks for 'float32'"):
+        CacheWriter(tmp_path, {**header(), "feature_dtype": "float32"})
+    with pytest.raises(CacheSettingsError, match="layers"):
+        CacheWriter(tmp_path, {**header(), "layers": [4, 8]})
+
+
+def test_write_error_keeps_cache_valid_and_resumable(tmp_path, monkeypatch):
+    samples = _samples(6)
+    w = CacheWriter(tmp_path, header("wds"), shard_bytes=80_000)
+    _write(w, samples[:3])
+    before = read_manifest(tmp_path)
+
+    def disk_full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    from come_distill.data import cache_writer
+
+    monkeypatch.setattr(cache_writer._TarShard, "add", disk_full)
+    with pytest.raises(CacheWriteError, match="No space left on device.*re-run the same command to resume"):
+        _write(w, samples[3:])
+    assert read_manifest(tmp_path) == before
+    monkeypatch.undo()
+
+    w = CacheWriter(tmp_path, header("wds"), shard_bytes=80_000)
+    _write(w, [s for s in samples if s[0] not in w.done])
+    w.close(complete=True)
+    assert sorted(_read_all(tmp_path)) == sorted(s[0] for s in samples)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_corrupt_shard_is_an_error_naming_the_file_or_skipped(tmp_path, fmt):
+    make_cache(tmp_path, fmt, counts={"train": 12})
+    shard = Cache(tmp_path).shards("train")[0]
+    data = bytearray(shard.path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.path.write_bytes(bytes(data))
+    with pytest.raises(CorruptShardError, match=shard.path.name):
+        _read_all(tmp_path)
+    with pytest.warns(UserWarning, match="skipping corrupt shard"):
+        got = _read_all(tmp_path, skip_corrupt=True)
+    assert 0 < len(got) == 12 - shard.samples
+    assert [s.path for s, _ in Cache(tmp_path).verify_all()] == [shard.path]
+
+
+def test_schema_layer_target_and_empty_split_errors(tmp_path):
+    make_cache(tmp_path, counts={"train": 3, "val": 0})
+    cache = Cache(tmp_path)
+    with pytest.raises(CacheError, match=r"no layer 15; it holds layers \[4\]"):
+        cache.check_layer(15)
+    with pytest.raises(CacheError, match=r"no target 'point'; it holds targets \['depth'\]"):
+        cache.check_target("point")
+    with pytest.raises(CacheError, match="split 'val' .* has no segments"):
+        SegmentStream(cache, "val", 4, "depth")
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    (tmp_path / "manifest.json").write_text(json.dumps({**manifest, "schema": "come-cache/0"}))
+    with pytest.raises(CacheError, match="schema 'come-cache/0'.*rebuild"):
+        Cache(tmp_path)
+    with pytest.raises(CacheError, match="does not exist"):
+        Cache(tmp_path / "nowhere")
+    with pytest.raises(CacheError, match="not a come-distill cache"):
+        Cache(tmp_path.parent)
+
+
+def test_non_finite_confidence_is_refused_by_the_writer_and_the_reader(tmp_path):
+    key, f, c, t = _samples(1)[0]
+    bad = {"depth": np.where(np.arange(c["depth"].size).reshape(c["depth"].shape) == 3, np.nan, c["depth"])}
+    with CacheWriter(tmp_path / "w", header()) as w:
+        with pytest.raises(CacheError, match="not finite"):
+            w.write("train", key, f, bad, t, {})
+    make_cache(tmp_path / "r", counts={"train": 1})
+    shard = Cache(tmp_path / "r").shards("train")[0]
+    sample = next(read_shard(shard.path, "wds", ("depth_conf",)))
+    stream = SegmentStream(Cache(tmp_path / "r"), "train", 4, "depth", verify=False)
+    with pytest.raises(CacheError, match="non-finite depth"):
+        stream._to_tensors({"__key__": sample["__key__"], "l4": f[4], "depth_conf": bad["depth"]})
+
+
+@pytest.mark.parametrize("shard_bytes", [20_000, 10_000_000])  # many shards / a single shard
+def test_consumers_read_disjoint_parts_that_cover_the_split(tmp_path, monkeypatch, shard_bytes):
+    make_cache(tmp_path, counts={"train": 24}, shard_bytes=shard_bytes)
+    cache = Cache(tmp_path)
+    seen = []
+    for consumer in range(4):
+        stream = SegmentStream(cache, "train", 4, "depth", shuffle=True, seed=3)
+        monkeypatch.setattr(stream, "_consumer", lambda c=consumer: (c, 4))
+        seen.append([it["key"] for it in stream])
+    flat = [k for part in seen for k in part]
+    assert len(flat) == len(set(flat)) == 24
+    assert all(part for part in seen)
+
+
+def test_shuffle_is_seeded_and_changes_with_the_epoch(tmp_path):
+    make_cache(tmp_path, counts={"train": 24}, shard_bytes=20_000)
+    cache = Cache(tmp_path)
+
+    def order(seed, epoch):
+        stream = SegmentStream(cache, "train", 4, "depth", shuffle=True, seed=seed)
+        stream.set_epoch(epoch)
+        return [it["key"] for it in stream]
+
+    assert order(1, 0) == order(1, 0)
+    assert order(1, 0) != order(1, 1)
+    assert sorted(order(1, 0)) == sorted(order(2, 0))
+
+
+def test_endless_stream_repeats(tmp_path):
+    make_cache(tmp_path, counts={"train": 3})
+    stream = iter(SegmentStream(Cache(tmp_path), "train", 4, "depth", repeat=True))
+    keys = [next(stream)["key"] for _ in range(7)]
+    assert len(set(keys)) == 3
+    assert isinstance(next(stream)["features"], torch.Tensor)
+
+
+def test_rank_manifests_merge_into_one(tmp_path):
+    samples = _samples(6)
+    for rank in (0, 1):
+        with CacheWriter(tmp_path, header(), shard_bytes=80_000, rank=rank, world_size=2) as w:
+            _write(w, samples[rank::2])
+            w.close(complete=True)
+    merged = merge_rank_manifests(tmp_path)
+    assert merged["complete"] is True
+    names = [s["name"] for s in merged["splits"]["train"]["shards"]]
+    assert any("-r000-" in n for n in names) and any("-r001-" in n for n in names)
+    assert sorted(_read_all(tmp_path)) == sorted(s[0] for s in samples)
