@@ -42,7 +42,9 @@ def get_loss(name: str, **options) -> Callable[[Tensor, Tensor], Tensor]:
 def sample_ordered_pairs(
     targets: Tensor, num_pairs: int, generator: torch.Generator | None = None
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Per row of ``targets`` [B, N], ``num_pairs`` index pairs (hi, lo) drawn uniformly among pairs with targets[hi] > targets[lo].
+    """Per row of ``targets`` [B, N], ``num_pairs`` pairs (hi, lo) drawn uniformly among the ordered ones.
+
+    Ordered means targets[hi] > targets[lo]; ties are not pairs.
 
     Returns ``hi``, ``lo`` [B, K] (int64) and ``valid`` [B] (False where a row has no such pair,
     i.e. all its targets tie; its indices are then arbitrary).
@@ -72,7 +74,7 @@ def sample_ordered_pairs(
 def ranking_loss(
     scores: Tensor, targets: Tensor, num_pairs: int = 32768, generator: torch.Generator | None = None
 ) -> Tensor:
-    """Pairwise logistic ranking loss (Burges et al. 2005): mean softplus(score_lo - score_hi) over sampled ordered pairs.
+    """Pairwise logistic ranking (Burges et al. 2005): mean softplus(score_lo - score_hi) over sampled ordered pairs.
 
     Segments whose targets all tie contribute nothing; if no segment has a pair the loss is 0
     with a zero (not NaN) gradient.

@@ -36,8 +36,8 @@ class MergeMaskIoU(Metric):
 
     def update(self, pred_scores: Tensor, target_conf: Tensor) -> None:
         """Add the segments of a batch: predicted scores and teacher confidence, [B, S, h, w] each."""
-        rows = [iou(merge_mask(pred_scores, p, self.group), merge_mask(target_conf, p, self.group)) for p in self.ratios]
-        self.ious.append(torch.stack(rows, dim=1))
+        masks = [(merge_mask(pred_scores, p, self.group), merge_mask(target_conf, p, self.group)) for p in self.ratios]
+        self.ious.append(torch.stack([iou(pred, target) for pred, target in masks], dim=1))
 
     def compute(self) -> dict[str, Tensor]:
         """Mean, CI bounds per ratio and the mean over ratios."""

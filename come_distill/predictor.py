@@ -12,8 +12,9 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
+
+from .backbones.layers import Block
 
 COME_LOSS_NAMES = {"ranking": "pairwise-rank", "mse": "mse"}
 """Project loss name -> the ``loss_function`` value the reference runtime understands."""
@@ -25,54 +26,6 @@ COME_TARGETS = {"depth": "Distill_DepthConf", "point": "Distill_PointConf", "min
 def expp1(scores: Tensor) -> Tensor:
     """The reference ``expp1`` activation, 1 + exp(x): raw scores -> positive Co-Me confidence."""
     return scores.exp() + 1.0
-
-
-class Attention(nn.Module):
-    """Multi-head self-attention with a fused qkv projection (names as the reference block)."""
-
-    def __init__(self, dim: int, num_heads: int) -> None:
-        super().__init__()
-        if dim % num_heads:
-            raise ValueError(f"latent dim {dim} is not divisible by num_heads {num_heads}")
-        self.num_heads = num_heads
-        self.qkv = nn.Linear(dim, 3 * dim)
-        self.proj = nn.Linear(dim, dim)
-
-    def forward(self, x: Tensor) -> Tensor:
-        """[B, N, d] -> [B, N, d]."""
-        b, n, d = x.shape
-        q, k, v = self.qkv(x).reshape(b, n, 3, self.num_heads, d // self.num_heads).permute(2, 0, 3, 1, 4)
-        return self.proj(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, n, d))
-
-
-class Mlp(nn.Module):
-    """Two-layer GELU feed-forward network."""
-
-    def __init__(self, dim: int, hidden: int) -> None:
-        super().__init__()
-        self.fc1 = nn.Linear(dim, hidden)
-        self.act = nn.GELU()
-        self.fc2 = nn.Linear(hidden, dim)
-
-    def forward(self, x: Tensor) -> Tensor:
-        """[..., d] -> [..., d]."""
-        return self.fc2(self.act(self.fc1(x)))
-
-
-class Block(nn.Module):
-    """Pre-norm transformer block without layer scale (LayerNorm eps 1e-5, biased qkv)."""
-
-    def __init__(self, dim: int, num_heads: int, mlp_ratio: float) -> None:
-        super().__init__()
-        self.norm1 = nn.LayerNorm(dim)
-        self.attn = Attention(dim, num_heads)
-        self.norm2 = nn.LayerNorm(dim)
-        self.mlp = Mlp(dim, int(dim * mlp_ratio))
-
-    def forward(self, x: Tensor) -> Tensor:
-        """[B, N, d] -> [B, N, d]."""
-        x = x + self.attn(self.norm1(x))
-        return x + self.mlp(self.norm2(x))
 
 
 class ConfidencePredictor(nn.Module):
@@ -102,13 +55,13 @@ class ConfidencePredictor(nn.Module):
         )
         d, pad = latent_dim, kernel_size // 2
         self.proj1 = nn.Linear(in_dim, d)
-        self.block = Block(d, num_heads, mlp_ratio)
+        self.block = Block(d, num_heads, mlp_ratio)  # pre-norm, LayerNorm eps 1e-5, biased qkv, no layer scale
         self.proj2 = nn.Sequential(
             nn.Conv2d(d, d, kernel_size, padding=pad, padding_mode="reflect"),
             nn.GELU(),
             nn.Conv2d(d, 1, kernel_size, padding=pad, padding_mode="reflect"),
         )
-        # Zero-initialised like the reference, so a fresh predictor matches it exactly.
+        # Zero-initialised, as in the reference.
         self.register_token = nn.Parameter(torch.zeros(1, num_registers, d)) if num_registers else None
 
     def forward(self, features: Tensor) -> Tensor:
@@ -122,7 +75,9 @@ class ConfidencePredictor(nn.Module):
         return self.proj2(x).reshape(b, s, h, w)
 
     @classmethod
-    def from_state_dict(cls, state_dict: Mapping[str, Tensor], source: str = "state dict", **kwargs) -> ConfidencePredictor:
+    def from_state_dict(
+        cls, state_dict: Mapping[str, Tensor], source: str = "state dict", **kwargs
+    ) -> ConfidencePredictor:
         """Build a float32 predictor from ``kwargs`` and load ``state_dict`` strictly, with a clear error."""
         model = cls(**kwargs)
         expected = {k: v.shape for k, v in model.state_dict().items()}

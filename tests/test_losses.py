@@ -11,7 +11,7 @@ from scipy.stats import chisquare
 
 from come_distill.losses import LOSSES, get_loss, mse_loss, ranking_loss, register_loss, sample_ordered_pairs
 
-small_targets = st.lists(st.integers(0, 4), min_size=1, max_size=30).map(lambda v: torch.tensor([v], dtype=torch.float32))
+small_targets = st.lists(st.integers(0, 4), min_size=1, max_size=30).map(lambda v: torch.tensor([v], dtype=torch.float))
 
 
 def test_registry():
@@ -87,9 +87,8 @@ def test_all_ties_give_zero_loss_and_zero_gradient():
 def test_tied_segment_does_not_dilute_the_others():
     scores, targets = torch.randn(1, 30), torch.rand(1, 30)
     alone = ranking_loss(scores, targets, generator=torch.Generator().manual_seed(0))
-    padded = ranking_loss(
-        torch.cat([scores, torch.randn(1, 30)]), torch.cat([targets, torch.ones(1, 30)]), generator=torch.Generator().manual_seed(0)
-    )
+    scores2, targets2 = torch.cat([scores, torch.randn(1, 30)]), torch.cat([targets, torch.ones(1, 30)])
+    padded = ranking_loss(scores2, targets2, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(alone, padded)
 
 

@@ -55,7 +55,7 @@ def test_merged_groups_score_no_higher_than_kept_and_ties_go_by_index(segment, p
     scores, group = segment
     flat_mask = merge_mask(scores, p, group).flatten(1)
     flat = group_scores(scores, group).flatten(1)
-    for row, mask in zip(flat, flat_mask):
+    for row, mask in zip(flat, flat_mask, strict=True):
         if mask.any() and (~mask).any():
             assert row[mask].max() <= row[~mask].min()
             # among groups tied at the boundary value, the merged ones have the lower indices

@@ -73,7 +73,7 @@ def test_segment_spearman_averages_per_segment():
     metric = SegmentSpearman()
     metric.update(preds[:3], target[:3])
     metric.update(preds[3:], target[3:])
-    expected = sum(spearmanr(p.flatten(), t.flatten()).statistic for p, t in zip(preds, target)) / 4
+    expected = sum(spearmanr(p.flatten(), t.flatten()).statistic for p, t in zip(preds, target, strict=True)) / 4
     assert metric.compute().item() == pytest.approx(expected, abs=1e-5)
     perfect = SegmentSpearman()
     perfect.update(target.exp(), target)
@@ -82,7 +82,8 @@ def test_segment_spearman_averages_per_segment():
 
 def test_baselines_shapes_and_meaning():
     features = torch.randn(2, 3, 4, 5, 16, dtype=torch.float16)
-    for scores in (random_scores(features, torch.Generator().manual_seed(0)), feature_norm_scores(features), similarity_scores(features)):
+    generator = torch.Generator().manual_seed(0)
+    for scores in (random_scores(features, generator), feature_norm_scores(features), similarity_scores(features)):
         assert scores.shape == (2, 3, 4, 5) and scores.dtype == torch.float32 and scores.isfinite().all()
     torch.testing.assert_close(feature_norm_scores(features), features.float().norm(dim=-1))
     one = random_scores(features, torch.Generator().manual_seed(1))

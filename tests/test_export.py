@@ -1,0 +1,144 @@
+"""Export: Lightning checkpoint -> Co-Me / safetensors -> back, and the come-export command line."""
+
+import json
+import shutil
+
+import pytest
+import torch
+from reference import reference_file
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from come_distill.export import INFO_KEYS, PREDICTOR_KEYS, SAFETENSORS_NAME, load_predictor, main
+from come_distill.predictor import ConfidencePredictor
+
+HPARAMS = dict(
+    in_dim=16,
+    latent_dim=32,
+    mlp_ratio=2.0,
+    num_heads=1,
+    kernel_size=3,
+    num_registers=2,
+    loss="ranking",
+    layer=15,
+    target="depth",
+    image_size=[518, 518],
+    segment_length=32,
+    lr=1e-3,
+    weight_decay=0.01,
+    max_steps=2000,
+)
+
+
+@pytest.fixture
+def predictor():
+    """A predictor with bfloat16-representable weights, so every format round-trips exactly."""
+    model = ConfidencePredictor(**{k: HPARAMS[k] for k in PREDICTOR_KEYS}).eval()
+    with torch.no_grad():
+        model.register_token.normal_()
+        for p in model.parameters():
+            p.copy_(p.to(torch.bfloat16).float())
+    return model
+
+
+@pytest.fixture
+def lightning_ckpt(tmp_path, predictor):
+    """A checkpoint laid out as the LightningModule writes it."""
+    state = {f"predictor.{k}": v for k, v in predictor.state_dict().items()}
+    state["loss_scale"] = torch.ones(1)  # other module state is ignored
+    path = tmp_path / "last.ckpt"
+    torch.save({"state_dict": state, "hyper_parameters": HPARAMS, "epoch": 3, "global_step": 2000}, path)
+    return path
+
+
+def scores(model):
+    """Scores on fixed features."""
+    with torch.no_grad():
+        return model(torch.randn(2, 3, 4, 5, 16, generator=torch.Generator().manual_seed(0)))
+
+
+def test_load_lightning(lightning_ckpt, predictor):
+    model, info = load_predictor(lightning_ckpt)
+    assert model.config == {k: HPARAMS[k] for k in PREDICTOR_KEYS}
+    assert info == {"format": "lightning", **{k: HPARAMS[k] for k in INFO_KEYS}}
+    assert torch.equal(scores(model.eval()), scores(predictor))
+
+
+@pytest.mark.parametrize("fmt", ["come", "safetensors"])
+def test_export_and_load_back(tmp_path, lightning_ckpt, predictor, fmt):
+    out = tmp_path / "out"
+    assert main([str(lightning_ckpt), "--format", fmt, "--out", str(out)]) == 0
+    path = out if fmt == "come" else out / SAFETENSORS_NAME
+    model, info = load_predictor(path)
+    assert torch.equal(scores(model.eval()), scores(predictor))
+    assert info == {"format": fmt, **{k: HPARAMS[k] for k in INFO_KEYS}}
+    if fmt == "come":
+        config = json.loads((out / "config.json").read_text())
+        assert config["inject_block_idx"] == 14 and config["loss_function"] == "pairwise-rank"
+        assert ConfidencePredictor.from_come(out / "checkpoint.pth").config == model.config
+
+
+def test_safetensors_metadata(tmp_path, lightning_ckpt):
+    assert main([str(lightning_ckpt), "--format", "safetensors", "--out", str(tmp_path)]) == 0
+    with safe_open(str(tmp_path / SAFETENSORS_NAME), framework="pt") as f:
+        metadata = f.metadata()
+        assert all(f.get_tensor(k).dtype == torch.float32 for k in f.keys())
+    assert metadata["schema"] == "come-distill-predictor/1"
+    assert {k: json.loads(metadata[k]) for k in PREDICTOR_KEYS + INFO_KEYS} == HPARAMS
+
+
+def test_released_come_predictor_converts_both_ways(tmp_path):
+    come = tmp_path / "come"
+    come.mkdir()
+    shutil.copy(reference_file("come_vggt_predictor_step2000.pth"), come / "checkpoint.pth")
+    shutil.copy(reference_file("come_vggt_predictor_config.json"), come / "config.json")
+    original, info = load_predictor(come)
+    assert info["layer"] == 15 and info["loss"] == "ranking" and info["target"] == "depth"
+    assert main([str(come), "--format", "safetensors", "--out", str(tmp_path / "st")]) == 0
+    assert main([str(tmp_path / "st" / SAFETENSORS_NAME), "--format", "come", "--out", str(tmp_path / "back")]) == 0
+    back = torch.load(tmp_path / "back" / "checkpoint.pth", map_location="cpu", weights_only=True)
+    released = torch.load(come / "checkpoint.pth", map_location="cpu", weights_only=True)
+    assert list(back) == list(released) and all(torch.equal(back[k], released[k]) for k in released)
+    assert load_predictor(tmp_path / "back")[1] == info
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (b"this is not a checkpoint", "is not a predictor checkpoint"),
+        ({"weights": torch.zeros(2)}, "is not a predictor checkpoint: expected a Lightning checkpoint"),
+        ({"state_dict": {}, "hyper_parameters": {"lr": 1.0}}, "no 'in_dim'"),
+        ({"state_dict": {}, "hyper_parameters": {"in_dim": 4}}, "missing keys"),
+    ],
+)
+def test_not_a_predictor_checkpoint(tmp_path, capsys, content, message):
+    path = tmp_path / "bad.ckpt"
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    else:
+        torch.save(content, path)
+    with pytest.raises(ValueError, match=message):
+        load_predictor(path)
+    assert main([str(path), "--out", str(tmp_path / "out")]) == 1
+    assert message.split(":")[0] in capsys.readouterr().err
+
+
+def test_not_a_safetensors_predictor(tmp_path):
+    garbage = tmp_path / "x.safetensors"
+    garbage.write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="not a safetensors file"):
+        load_predictor(garbage)
+    save_file({"w": torch.zeros(1)}, str(tmp_path / "y.safetensors"))
+    with pytest.raises(ValueError, match="schema"):
+        load_predictor(tmp_path / "y.safetensors")
+
+
+def test_cli_exit_codes(tmp_path, lightning_ckpt, capsys):
+    assert main([str(tmp_path / "missing.ckpt"), "--out", str(tmp_path)]) == 1
+    assert "not found" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(lightning_ckpt), "--format", "onnx", "--out", str(tmp_path)])
+    assert exit_info.value.code == 2
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(lightning_ckpt)])
+    assert exit_info.value.code == 2
