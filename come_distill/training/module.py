@@ -153,7 +153,7 @@ class DistillModule(L.LightningModule):
         grid_batch, self._grid_batch = self._grid_batch, None
         frames = self.hparams.log_images
         experiment = getattr(self.logger, "experiment", None)
-        if grid_batch is None or frames <= 0 or not hasattr(experiment, "add_image"):
+        if grid_batch is None or frames <= 0 or self.trainer.sanity_checking or not hasattr(experiment, "add_image"):
             return
         image = merge_mask_grid(
             grid_batch["thumb"], grid_batch["target"], grid_batch["scores"], p=0.5, group=self.group, frames=frames
