@@ -1,0 +1,34 @@
+"""Frozen teacher backbones: patch features of an encoder layer plus per-pixel confidence.
+
+Usage::
+
+    from come_distill.backbones import build
+    teacher = build("vggt", checkpoint="facebook/VGGT-1B")      # or a local model.safetensors / model.pt
+    out = teacher(images, layers=[15], targets=["depth"])       # images [B, S, 3, H, W] in [0, 1]
+    out.features[15]          # [B, S, h, w, C] patch tokens after encoder block 15
+    out.confidence["depth"]   # [B, S, H, W] per-pixel confidence
+
+Presets: :func:`available` (``vggt``, ``vggt-tiny``). Other models plug in through
+:class:`GenericTeacher`.
+"""
+
+from .checkpoint import CheckpointError, CheckpointInfo, load_checkpoint
+from .generic import GenericTeacher
+from .registry import available, build, register_teacher
+from .teacher import Teacher, TeacherOutput
+from .vggt import VGGT, VGGTConfig, VGGTTeacher
+
+__all__ = [
+    "VGGT",
+    "CheckpointError",
+    "CheckpointInfo",
+    "GenericTeacher",
+    "Teacher",
+    "TeacherOutput",
+    "VGGTConfig",
+    "VGGTTeacher",
+    "available",
+    "build",
+    "load_checkpoint",
+    "register_teacher",
+]

@@ -1,0 +1,162 @@
+"""Finding, reading and strictly loading teacher checkpoints.
+
+A checkpoint source is a local ``model.safetensors`` / ``model.pt`` file, a directory holding
+one of them, or a Hugging Face repository id (``facebook/VGGT-1B``) fetched with
+``huggingface_hub.hf_hub_download`` (``model.safetensors`` preferred, ``model.pt`` as fallback).
+Loading is strict: every tensor the built model needs must be present with its shape; keys
+under the prefixes of parts the model does not build (e.g. VGGT's ``camera_head.``) are
+ignored; anything else means the checkpoint belongs to another architecture.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+__all__ = [
+    "CheckpointError",
+    "CheckpointInfo",
+    "check_state_dict",
+    "file_sha256",
+    "load_checkpoint",
+    "read_state_dict",
+    "resolve_checkpoint",
+]
+
+#: File names looked up in a directory or a Hugging Face repository, in order of preference.
+CHECKPOINT_FILES = ("model.safetensors", "model.pt")
+_SUFFIXES = (".safetensors", ".pt", ".pth", ".bin")
+_HF_REPO_ID = re.compile(r"^[\w.-]+/[\w.-]+$")
+_SHOWN_KEYS = 5
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint cannot be found, read, or does not fit the model."""
+
+
+@dataclass(frozen=True)
+class CheckpointInfo:
+    """The weights file a model was loaded from (recorded in the cache manifest)."""
+
+    path: Path
+    sha256: str
+
+    def to_dict(self) -> dict[str, str]:
+        return {"path": str(self.path), "sha256": self.sha256}
+
+
+def file_sha256(path: str | os.PathLike[str], chunk_size: int = 1 << 20) -> str:
+    """Hex sha256 of a file, read in chunks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(chunk_size):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _download(repo_id: str) -> Path:
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError, RepositoryNotFoundError
+
+    offline: Exception | None = None
+    for filename in CHECKPOINT_FILES:
+        try:
+            return Path(hf_hub_download(repo_id, filename))
+        except LocalEntryNotFoundError as error:  # offline, or the Hub is unreachable, and not cached
+            offline = error
+        except EntryNotFoundError:  # the repository has no such file: try the next name
+            continue
+        except RepositoryNotFoundError as error:
+            raise CheckpointError(f"Hugging Face repository {repo_id!r} not found (or it needs a login)") from error
+    if offline is not None:
+        raise CheckpointError(
+            f"cannot download checkpoint {repo_id!r}: the Hugging Face Hub is unreachable or offline "
+            f"(HF_HUB_OFFLINE) and the file is not in the local cache. Download the checkpoint "
+            f"({' or '.join(CHECKPOINT_FILES)}) on a machine with internet access, e.g. "
+            f"`huggingface-cli download {repo_id} {CHECKPOINT_FILES[0]}`, and pass its path as checkpoint=PATH"
+        ) from offline
+    raise CheckpointError(f"Hugging Face repository {repo_id!r} has none of {', '.join(CHECKPOINT_FILES)}")
+
+
+def resolve_checkpoint(source: str | os.PathLike[str]) -> Path:
+    """Local path of the checkpoint file for a file, a directory, or a Hugging Face repo id."""
+    path = Path(source).expanduser()
+    if path.is_file():
+        return path
+    if path.is_dir():
+        for filename in CHECKPOINT_FILES:
+            if (path / filename).is_file():
+                return path / filename
+        raise CheckpointError(f"directory {path} holds none of {', '.join(CHECKPOINT_FILES)}")
+    text = str(source)
+    if _HF_REPO_ID.match(text) and not text.endswith(_SUFFIXES):
+        return _download(text)
+    raise FileNotFoundError(f"checkpoint {text!r} does not exist (expected a file, a directory or a Hugging Face repo id)")
+
+
+def read_state_dict(path: str | os.PathLike[str]) -> dict[str, Tensor]:
+    """Tensors of a ``.safetensors`` file or a ``torch.save``-d state dict, on the CPU."""
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    try:
+        if path.suffix == ".safetensors":
+            return load_file(path, device="cpu")
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:
+        raise CheckpointError(f"cannot read checkpoint {path}: {error}") from error
+    if not isinstance(state, dict) or not all(isinstance(value, Tensor) for value in state.values()):
+        raise CheckpointError(f"{path} does not hold a flat state dict of tensors")
+    return state
+
+
+def _listing(keys: Sequence[str]) -> str:
+    shown = ", ".join(keys[:_SHOWN_KEYS])
+    return f"{len(keys)} ({shown}{', ...' if len(keys) > _SHOWN_KEYS else ''})"
+
+
+def check_state_dict(
+    model: nn.Module, state: dict[str, Tensor], ignore_prefixes: Sequence[str] = (), source: str = "checkpoint"
+) -> dict[str, Tensor]:
+    """The entries of ``state`` that ``model`` needs; raises :class:`CheckpointError` on any mismatch."""
+    expected = model.state_dict()
+    ignored = tuple(ignore_prefixes)
+    missing = [key for key in expected if key not in state]
+    unexpected = [key for key in state if key not in expected and not key.startswith(ignored)]
+    mismatched = [
+        f"{key} {list(state[key].shape)} vs {list(value.shape)}"
+        for key, value in expected.items()
+        if key in state and state[key].shape != value.shape
+    ]
+    problems = []
+    if missing:
+        problems.append(f"missing keys: {_listing(missing)}")
+    if unexpected:
+        problems.append(f"unexpected keys: {_listing(unexpected)}")
+    if mismatched:
+        problems.append(f"shape mismatches (checkpoint vs model): {_listing(mismatched)}")
+    if problems:
+        hint = (
+            "it looks like another architecture: check the configuration (encoder size, embed_dim, depth, heads)"
+            if unexpected or mismatched
+            else "it is incomplete or belongs to another architecture"
+        )
+        raise CheckpointError(f"{source} does not fit the model ({hint}); " + "; ".join(problems))
+    return {key: state[key] for key in expected}
+
+
+def load_checkpoint(
+    model: nn.Module, source: str | os.PathLike[str], ignore_prefixes: Sequence[str] = ()
+) -> CheckpointInfo:
+    """Strictly load ``source`` (file, directory or Hugging Face repo id) into ``model``."""
+    path = resolve_checkpoint(source)
+    state = check_state_dict(model, read_state_dict(path), ignore_prefixes, source=f"checkpoint {path}")
+    model.load_state_dict(state)
+    return CheckpointInfo(path=path.resolve(), sha256=file_sha256(path))

@@ -1,0 +1,141 @@
+"""DINOv2 vision transformer with register tokens, as used inside VGGT and Pi3.
+
+State-dict names follow the released DINOv2 models (``patch_embed.proj``, ``cls_token``,
+``pos_embed``, ``register_tokens``, ``mask_token``, ``blocks.N``, ``norm``). The position
+embedding is resized (bicubic, antialiased) to any input whose sides are multiples of the
+patch size, so one checkpoint serves every image size.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Collection
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .layers import Block, PatchEmbed
+
+__all__ = ["DINOV2_SIZES", "DINOv2"]
+
+#: ``name -> (embed_dim, depth, num_heads)`` of the released DINOv2 sizes (ViT-S/B/L/g).
+DINOV2_SIZES: dict[str, tuple[int, int, int]] = {
+    "vits": (384, 12, 6),
+    "vitb": (768, 12, 12),
+    "vitl": (1024, 24, 16),
+    "vitg": (1536, 40, 24),
+}
+
+
+class DINOv2(nn.Module):
+    """DINOv2 ViT: ``[cls, registers..., patches...]`` tokens through pre-norm blocks.
+
+    Args:
+        img_size: Square image size the position embedding was trained for.
+        patch_size: Patch size in pixels.
+        embed_dim: Token dimension.
+        depth: Number of blocks.
+        num_heads: Attention heads.
+        mlp_ratio: MLP hidden size relative to ``embed_dim``.
+        num_register_tokens: Register tokens inserted after the class token.
+        init_values: LayerScale initial value (``None`` disables layer scale).
+        mask_token: Whether to hold the (unused at inference) ``mask_token`` parameter that
+            released checkpoints carry; Pi3's encoder has none.
+    """
+
+    def __init__(
+        self,
+        img_size: int = 518,
+        patch_size: int = 14,
+        embed_dim: int = 1024,
+        depth: int = 24,
+        num_heads: int = 16,
+        mlp_ratio: float = 4.0,
+        num_register_tokens: int = 4,
+        init_values: float | None = 1.0,
+        mask_token: bool = True,
+    ) -> None:
+        super().__init__()
+        if img_size % patch_size:
+            raise ValueError(f"img_size {img_size} is not a multiple of patch_size {patch_size}")
+        self.patch_size = patch_size
+        self.embed_dim = embed_dim
+        self.num_prefix_tokens = 1 + num_register_tokens
+        grid = img_size // patch_size
+
+        self.patch_embed = PatchEmbed(patch_size, 3, embed_dim)
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, embed_dim))
+        self.pos_embed = nn.Parameter(torch.zeros(1, grid * grid + 1, embed_dim))
+        self.register_tokens = nn.Parameter(torch.zeros(1, num_register_tokens, embed_dim)) if num_register_tokens else None
+        self.blocks = nn.ModuleList(
+            Block(embed_dim, num_heads, mlp_ratio, init_values=init_values, norm_eps=1e-6) for _ in range(depth)
+        )
+        self.norm = nn.LayerNorm(embed_dim, eps=1e-6)
+        self.mask_token = nn.Parameter(torch.zeros(1, embed_dim), requires_grad=False) if mask_token else None
+        self.init_weights()
+
+    def init_weights(self) -> None:
+        """The DINOv2 initialisation: truncated-normal position embedding and linear weights."""
+        nn.init.trunc_normal_(self.pos_embed, std=0.02)
+        nn.init.normal_(self.cls_token, std=1e-6)
+        if self.register_tokens is not None:
+            nn.init.normal_(self.register_tokens, std=1e-6)
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                nn.init.trunc_normal_(module.weight, std=0.02)
+                if module.bias is not None:
+                    nn.init.zeros_(module.bias)
+
+    def position_embedding(self, height: int, width: int) -> Tensor:
+        """Position embedding ``[1, 1 + height*width, C]`` for a ``height x width`` patch grid."""
+        grid = math.isqrt(self.pos_embed.shape[1] - 1)
+        if height == width == grid:
+            return self.pos_embed
+        pos = self.pos_embed.float()
+        patch_pos = pos[:, 1:].reshape(1, grid, grid, -1).permute(0, 3, 1, 2)
+        patch_pos = F.interpolate(patch_pos, size=(height, width), mode="bicubic", antialias=True)
+        patch_pos = patch_pos.flatten(2).transpose(1, 2)
+        return torch.cat((pos[:, :1], patch_pos), dim=1).to(self.pos_embed.dtype)
+
+    def prepare_tokens(self, images: Tensor) -> Tensor:
+        """Embed ``[N, 3, H, W]`` images into ``[N, 1 + registers + h*w, C]`` tokens."""
+        _, _, height, width = images.shape
+        if height % self.patch_size or width % self.patch_size:
+            raise ValueError(f"image size {height}x{width} is not a multiple of the patch size {self.patch_size}")
+        x = self.patch_embed(images)
+        x = torch.cat((self.cls_token.expand(x.shape[0], -1, -1), x), dim=1)
+        x = x + self.position_embedding(height // self.patch_size, width // self.patch_size).to(x.dtype)
+        if self.register_tokens is not None:
+            x = torch.cat((x[:, :1], self.register_tokens.expand(x.shape[0], -1, -1), x[:, 1:]), dim=1)
+        return x
+
+    def forward(
+        self, images: Tensor, layers: Collection[int] = (), final: bool = True
+    ) -> tuple[Tensor | None, dict[int, Tensor]]:
+        """Run the encoder on ``[N, 3, H, W]`` (already normalised) images.
+
+        Args:
+            images: Input batch.
+            layers: 1-based block numbers whose raw outputs to return (layer ``L`` is the
+                output of ``blocks[L - 1]``).
+            final: Run all blocks and return the final normed patch tokens; when ``False``
+                the pass stops after the last requested layer and ``None`` is returned.
+
+        Returns:
+            ``(normed patch tokens [N, h*w, C] or None, {L: patch tokens [N, h*w, C]})``;
+            class and register tokens are dropped.
+        """
+        wanted = set(layers)
+        outside = sorted(layer for layer in wanted if not 1 <= layer <= len(self.blocks))
+        if outside:
+            raise ValueError(f"layers {outside} are outside 1..{len(self.blocks)}")
+        last = len(self.blocks) if final else max(wanted, default=0)
+        x = self.prepare_tokens(images)
+        intermediates: dict[int, Tensor] = {}
+        for number, block in enumerate(self.blocks[:last], start=1):
+            x = block(x)
+            if number in wanted:
+                intermediates[number] = x[:, self.num_prefix_tokens :]
+        normed = self.norm(x)[:, self.num_prefix_tokens :] if final else None
+        return normed, intermediates

@@ -1,0 +1,154 @@
+"""The frozen-teacher interface every backbone implements.
+
+A teacher maps a batch of segments ``[B, S, 3, H, W]`` (RGB in [0, 1]) to the patch features
+of some encoder layers and the per-pixel confidence of some targets. Layers are 1-based
+block numbers of the patch encoder; ``min`` is derived here as the per-pixel minimum of
+``depth`` and ``point`` for any teacher that provides both.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from .checkpoint import CheckpointInfo
+
+__all__ = ["Teacher", "TeacherOutput"]
+
+
+@dataclass
+class TeacherOutput:
+    """What a teacher returns for one batch.
+
+    Attributes:
+        features: ``{layer: [B, S, h, w, C]}`` float32 patch tokens after encoder block ``layer``.
+        confidence: ``{target: [B, S, H, W]}`` float32 per-pixel confidence.
+    """
+
+    features: dict[int, Tensor]
+    confidence: dict[str, Tensor]
+
+
+class Teacher(nn.Module, ABC):
+    """A frozen backbone (always in eval mode, no gradients) wrapping ``model``.
+
+    Subclasses implement :meth:`compute` for their base targets.
+
+    Args:
+        model: The wrapped network; it is frozen.
+        name: Name of the teacher (the preset name), used in messages and the manifest.
+        patch_size: Patch size in pixels.
+        num_layers: Number of blocks of the patch encoder.
+        feature_dim: Channels of the encoder's patch tokens.
+        base_targets: Confidence targets :meth:`compute` can produce.
+        default_image_size: ``(H, W)`` the teacher is meant to run at.
+        config: JSON-able configuration, recorded by :meth:`describe`.
+        checkpoint: The weights file it was loaded from, if any.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        *,
+        name: str,
+        patch_size: int,
+        num_layers: int,
+        feature_dim: int,
+        base_targets: Sequence[str],
+        default_image_size: tuple[int, int],
+        config: Mapping[str, Any],
+        checkpoint: CheckpointInfo | None = None,
+    ) -> None:
+        super().__init__()
+        self.model = model
+        self.name = name
+        self.patch_size = patch_size
+        self.num_layers = num_layers
+        self.feature_dim = feature_dim
+        self.base_targets = tuple(base_targets)
+        derived = ("min",) if {"depth", "point"} <= set(self.base_targets) else ()
+        self.targets: tuple[str, ...] = self.base_targets + derived
+        self.default_image_size = tuple(default_image_size)
+        self.config = dict(config)
+        self.checkpoint = checkpoint
+        self.requires_grad_(False)
+        self.train(False)
+
+    def train(self, mode: bool = True) -> Teacher:
+        """Teachers stay in eval mode whatever the caller asks (e.g. a parent's ``.train()``)."""
+        return super().train(False)
+
+    def check_layers(self, layers: Sequence[int]) -> tuple[int, ...]:
+        """Validate 1-based encoder layers; returns them sorted and deduplicated."""
+        for layer in layers:
+            if isinstance(layer, bool) or not isinstance(layer, int):
+                raise TypeError(f"layers must be integers, got {layer!r}")
+            if not 1 <= layer <= self.num_layers:
+                raise ValueError(
+                    f"layer {layer} is outside 1..{self.num_layers} for {self.name} "
+                    f"(the encoder has {self.num_layers} blocks)"
+                )
+        return tuple(sorted(set(layers)))
+
+    def check_targets(self, targets: Sequence[str]) -> tuple[str, ...]:
+        """Validate confidence targets; returns them deduplicated, in the given order."""
+        if isinstance(targets, str):
+            targets = (targets,)
+        for target in targets:
+            if target not in self.targets:
+                raise ValueError(f"unknown target {target!r} for {self.name}; valid targets: {', '.join(self.targets)}")
+        return tuple(dict.fromkeys(targets))
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-able description for the cache manifest: name, config, checkpoint path and sha256."""
+        return {
+            "name": self.name,
+            "config": self.config,
+            "patch_size": self.patch_size,
+            "num_layers": self.num_layers,
+            "feature_dim": self.feature_dim,
+            "targets": list(self.targets),
+            "default_image_size": list(self.default_image_size),
+            "checkpoint": self.checkpoint.to_dict() if self.checkpoint is not None else None,
+        }
+
+    @abstractmethod
+    def compute(
+        self, images: Tensor, layers: tuple[int, ...], targets: tuple[str, ...]
+    ) -> tuple[dict[int, Tensor], dict[str, Tensor]]:
+        """Features ``{layer: [B, S, h, w, C]}`` and confidence ``{target: [B, S, H, W]}``.
+
+        ``layers`` and ``targets`` are validated; ``targets`` holds base targets only and
+        may be empty (then only the encoder up to the last layer needs to run).
+        """
+
+    def forward(
+        self, images: Tensor, layers: Sequence[int] = (), targets: Sequence[str] | None = None
+    ) -> TeacherOutput:
+        """Features of ``layers`` and confidence of ``targets`` for ``images`` ``[B, S, 3, H, W]`` in [0, 1].
+
+        ``targets=None`` means the teacher's first target (VGGT: ``depth``); ``()`` means none.
+        """
+        layers = self.check_layers(layers)
+        targets = self.check_targets(self.targets[:1] if targets is None else targets)
+        if images.ndim != 5 or images.shape[2] != 3:
+            raise ValueError(f"images must be [B, S, 3, H, W], got {list(images.shape)}")
+        if not images.is_floating_point():
+            raise TypeError(f"images must be floating point RGB in [0, 1], got {images.dtype}")
+        height, width = images.shape[-2:]
+        if height % self.patch_size or width % self.patch_size:
+            raise ValueError(f"image size {height}x{width} is not a multiple of the patch size {self.patch_size}")
+        base = tuple(dict.fromkeys(t for target in targets for t in (("depth", "point") if target == "min" else (target,))))
+        with torch.no_grad():
+            features, confidence = self.compute(images.float(), layers, base)
+            if "min" in targets:
+                confidence["min"] = torch.minimum(confidence["depth"], confidence["point"])
+        return TeacherOutput(
+            features={layer: features[layer].float() for layer in layers},
+            confidence={target: confidence[target].float() for target in targets},
+        )
