@@ -8,7 +8,7 @@ import io
 import json
 import os
 import re
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -72,6 +72,8 @@ class _TarShard:
 
     def abort(self) -> None:
         try:
+            with suppress(OSError, ValueError):  # the stream may be what failed; its bytes are dropped anyway
+                self._tar.close()
             self._file.close()
         finally:
             self.path.unlink(missing_ok=True)

@@ -1,0 +1,246 @@
+"""Runs a frozen teacher over image segments once and writes what distillation needs to a cache."""
+
+from __future__ import annotations
+
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader
+
+from .. import __version__
+from ..backbones import build
+from ..data.cache_format import SPLITS
+from ..data.cache_writer import CacheWriter
+from ..data.images import SegmentFrames, collate_segments
+from ..data.sources import (
+    Segment,
+    cap_segments,
+    detect_layout,
+    find_trajectories,
+    make_segments,
+    split_by_env,
+    split_trajectories,
+)
+
+__all__ = ["BuildConfig", "BuildSummary", "build_cache", "pool_per_patch", "plan_segments"]
+
+
+@dataclass
+class BuildConfig:
+    """Everything `come-cache` is asked to do (its flags, one field each)."""
+
+    data: Path
+    out: Path
+    model: str = "vggt"
+    checkpoint: str | None = None
+    layers: Sequence[int] = (15,)
+    targets: Sequence[str] = ("depth",)
+    layout: str | None = None
+    camera: str | None = None
+    format: str = "wds"
+    shard_bytes: int = 1 << 30
+    feature_dtype: str = "float16"
+    device: str = "auto"
+    batch_size: int = 1
+    workers: int = 4
+    segment_length: int = 32
+    frame_step: int = 1
+    image_size: tuple[int, int] | None = None
+    split: tuple[float, float, float] = (0.8, 0.1, 0.1)
+    val_envs: Sequence[str] = ()
+    test_envs: Sequence[str] = ()
+    seed: int = 0
+    max_segments: int | None = None
+    strict: bool = False
+    rank: int = 0
+    world_size: int = 1
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class BuildSummary:
+    """What a build did, for the closing report."""
+
+    written: int = 0
+    resumed: int = 0
+    skipped: list[dict[str, str]] = field(default_factory=list)
+    shards: int = 0
+    bytes: int = 0
+    frames: int = 0
+    seconds: float = 0.0
+    complete: bool = False
+
+
+def pool_per_patch(confidence: torch.Tensor, patch_size: int) -> torch.Tensor:
+    """Average per-pixel confidence [B,S,H,W] over each patch -> [B,S,H/p,W/p] (DESIGN.md)."""
+    b, s, h, w = confidence.shape
+    pooled = F.avg_pool2d(confidence.reshape(b * s, 1, h, w).float(), patch_size)
+    return pooled.reshape(b, s, h // patch_size, w // patch_size)
+
+
+def resolve_device(device: str) -> torch.device:
+    """`auto` = this process's GPU (LOCAL_RANK under torchrun) when there is one, else the CPU."""
+    if device != "auto":
+        return torch.device(device)
+    if torch.cuda.is_available():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    return torch.device("cpu")
+
+
+def plan_segments(cfg: BuildConfig) -> tuple[str, dict[str, list[Segment]]]:
+    """The dataset layout and the segments of every split, deterministic for the seed."""
+    layout = cfg.layout or detect_layout(cfg.data)
+    trajectories = find_trajectories(cfg.data, layout, cfg.camera)
+    if cfg.val_envs or cfg.test_envs:
+        by_split = split_by_env(trajectories, {"val": list(cfg.val_envs), "test": list(cfg.test_envs)})
+    else:
+        by_split = split_trajectories(trajectories, cfg.split, cfg.seed)
+    segments = {
+        split: cap_segments(make_segments(trajs, cfg.segment_length, cfg.frame_step), cfg.max_segments, cfg.seed)
+        for split, trajs in by_split.items()
+    }
+    return layout, segments
+
+
+def sample_key(key: str) -> str:
+    """A segment's cache key; '.' (webdataset's field separator) in folder names becomes '_'."""
+    return key.replace(".", "_")
+
+
+class _Background:
+    """Runs the cache writer's calls in order on one thread, so that the teacher never waits for the disk.
+
+    The first error stops the work and is raised in the caller at its next `put` or at `close`.
+    """
+
+    def __init__(self, depth: int = 4) -> None:
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True, name="come-cache-writer")
+        self._thread.start()
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not None:
+            if self._error is None:
+                fn, args = item
+                try:
+                    fn(*args)
+                except BaseException as err:  # re-raised in the caller
+                    self._error = err
+
+    def put(self, fn: Callable[..., None], *args: Any) -> None:
+        if self._error is not None:
+            raise self._error
+        self._queue.put((fn, args))
+
+    def close(self, raise_error: bool = True) -> None:
+        self._queue.put(None)
+        self._thread.join()
+        if raise_error and self._error is not None:
+            raise self._error
+
+
+def build_cache(cfg: BuildConfig, progress: Callable[[int, int, str], None] | None = None) -> BuildSummary:
+    """Build (or resume) the cache described by `cfg`; returns what was done.
+
+    The teacher is built and the layers checked before anything is written, so a wrong checkpoint or
+    layer leaves no cache behind. `progress(done, total, key)` is called after every segment.
+    """
+    if cfg.world_size < 1 or not 0 <= cfg.rank < cfg.world_size:
+        raise ValueError(f"rank {cfg.rank} is not in 0..{cfg.world_size - 1} (world size {cfg.world_size})")
+    device = resolve_device(cfg.device)
+    teacher = build(cfg.model, checkpoint=cfg.checkpoint, targets=list(cfg.targets), **cfg.overrides)
+    teacher.check_layers(list(cfg.layers))
+    teacher = teacher.to(device)
+    image_size = tuple(cfg.image_size or teacher.default_image_size)
+    patch = teacher.patch_size
+    if image_size[0] % patch or image_size[1] % patch:
+        raise ValueError(f"image size {image_size[0]}x{image_size[1]} is not a multiple of the patch size {patch}")
+    layout, segments = plan_segments(cfg)
+
+    header = {
+        "backbone": teacher.describe(),
+        "layers": sorted(int(x) for x in cfg.layers),
+        "feature_dim": teacher.feature_dim,
+        "patch_size": patch,
+        "image_size": list(image_size),
+        "grid": [image_size[0] // patch, image_size[1] // patch],
+        "targets": list(cfg.targets),
+        "feature_dtype": cfg.feature_dtype,
+        "segment_length": cfg.segment_length,
+        "frame_step": cfg.frame_step,
+        "format": cfg.format,
+        "source": {
+            "dataset": layout,
+            "root": str(Path(cfg.data).resolve()),
+            "camera": cfg.camera,
+            "split": {"fractions": list(cfg.split), "val_envs": list(cfg.val_envs),
+                      "test_envs": list(cfg.test_envs), "seed": cfg.seed},
+            "max_segments": cfg.max_segments,
+            "counts": {split: len(segs) for split, segs in segments.items()},
+        },
+    }
+    writer = CacheWriter(cfg.out, header, cfg.shard_bytes, cfg.rank, cfg.world_size, tool_version=__version__)
+    mine = [(split, seg) for split in SPLITS for i, seg in enumerate(segments[split]) if i % cfg.world_size == cfg.rank]
+    todo = [(split, seg) for split, seg in mine if sample_key(seg.key) not in writer.done]
+    summary = BuildSummary(resumed=len(mine) - len(todo))
+    split_of = {sample_key(seg.key): split for split, seg in todo}
+
+    loader = DataLoader(
+        SegmentFrames([seg for _, seg in todo], image_size, patch), batch_size=cfg.batch_size,
+        num_workers=cfg.workers, collate_fn=collate_segments, pin_memory=device.type == "cuda",
+    )
+    start = time.perf_counter()
+    background = _Background()
+    done = 0
+
+    def skip(key: str, reason: str) -> None:
+        if cfg.strict:
+            raise RuntimeError(f"segment {key}: {reason} (--strict makes this fatal; drop it to skip such segments)")
+        background.put(writer.skip, key, reason)
+
+    try:
+        for batch in loader:
+            for failed in batch["errors"]:
+                skip(sample_key(failed["key"]), failed["error"])
+            done += len(batch["errors"])
+            if batch["images"] is None:
+                continue
+            images = batch["images"].to(device, non_blocking=True)
+            out = teacher(images, layers=list(cfg.layers), targets=list(cfg.targets))
+            dtype = getattr(torch, cfg.feature_dtype)
+            features = {layer: f.to(dtype).cpu().numpy() for layer, f in out.features.items()}
+            pooled = {t: pool_per_patch(c, patch).cpu().numpy() for t, c in out.confidence.items()}
+            thumbs = batch["thumbs"].numpy()
+            for i, key in enumerate(map(sample_key, batch["keys"])):
+                bad = [t for t, c in pooled.items() if not np.isfinite(c[i]).all()]
+                if bad:
+                    skip(key, f"non-finite teacher confidence ({', '.join(bad)})")
+                else:
+                    background.put(writer.write, split_of[key], key, {layer: f[i] for layer, f in features.items()},
+                                   {t: c[i] for t, c in pooled.items()}, thumbs[i], batch["meta"][i])
+                    summary.written += 1
+                    summary.frames += thumbs.shape[1]
+                done += 1
+                if progress:
+                    progress(done, len(todo), key)
+        background.close()
+    except BaseException:
+        background.close(raise_error=False)
+        writer.abort()
+        raise
+    manifest = writer.close(complete=True)
+    summary.seconds = time.perf_counter() - start
+    summary.complete = bool(manifest.get("complete"))
+    summary.skipped = list(manifest["skipped"])
+    shards = [s for split in manifest["splits"].values() for s in split["shards"]]
+    summary.shards, summary.bytes = len(shards), sum(s["bytes"] for s in shards)
+    return summary

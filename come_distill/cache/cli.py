@@ -1,0 +1,140 @@
+"""`come-cache`: build, resume or verify a feature cache, with a progress bar and a closing summary."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import sys
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from ..data.cache_format import FEATURE_DTYPES, FORMATS, TARGETS, CacheError
+from ..data.cache_reader import Cache
+from .builder import BuildConfig, BuildSummary, build_cache
+
+__all__ = ["main", "parse_size"]
+
+_UNITS = {"": 1, "B": 1, "KB": 10**3, "MB": 10**6, "GB": 10**9, "KIB": 2**10, "MIB": 2**20, "GIB": 2**30}
+
+
+def parse_size(text: str) -> int:
+    """'1GB', '512MiB' or a plain number of bytes."""
+    match = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*([A-Za-z]*)\s*", text)
+    if not match or match.group(2).upper() not in _UNITS:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a size such as 1GB, 512MiB or 1000000")
+    return int(float(match.group(1)) * _UNITS[match.group(2).upper()])
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    match = re.fullmatch(r"(\d+)(?:[x,](\d+))?", text)
+    if not match:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an image size such as 518 or 294x518 (HxW)")
+    h = int(match.group(1))
+    return h, int(match.group(2) or h)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="come-cache",
+        description="Run a frozen teacher over image sequences once and cache mid-layer patch features "
+        "and patch-pooled confidence for distillation (schema come-cache/1).",
+    )
+    p.add_argument("--verify", type=Path, metavar="DIR", help="check every shard of an existing cache and exit")
+    p.add_argument("--model", default="vggt", help="teacher preset (vggt, vggt-tiny, ...); default vggt")
+    p.add_argument("--checkpoint", help="weights: a local model.pt/model.safetensors or a Hugging Face repo id")
+    p.add_argument("--layer", type=int, nargs="+", default=[15], help="encoder layer(s), 1-based; default 15")
+    p.add_argument("--target", nargs="+", default=["depth"], choices=TARGETS, help="confidence target(s)")
+    p.add_argument("--data", type=Path, help="dataset root (TartanAir v1, v2 or a folder of sequences)")
+    p.add_argument("--layout", choices=["tartanair_v1", "tartanair_v2", "folders"], help="override detection")
+    p.add_argument("--camera", help="TartanAir camera (v1: left, right; v2: lcam_front, ...)")
+    p.add_argument("--out", type=Path, help="cache directory to create or resume")
+    p.add_argument("--format", default="wds", choices=sorted(FORMATS), help="webdataset tar or HDF5 shards")
+    p.add_argument("--shard-size", type=parse_size, default=parse_size("1GB"), help="bytes per shard (1GB)")
+    p.add_argument("--feature-dtype", default="float16", choices=FEATURE_DTYPES)
+    p.add_argument("--device", default="auto", help="auto (this rank's GPU, else CPU), cpu, cuda, cuda:1, ...")
+    p.add_argument("--batch-size", type=int, default=1, help="segments per teacher forward pass")
+    p.add_argument("--workers", type=int, default=4, help="DataLoader workers decoding images")
+    p.add_argument("--segment-length", type=int, default=32, help="frames per segment (S)")
+    p.add_argument("--frame-step", type=int, default=1, help="take every n-th frame")
+    p.add_argument("--image-size", type=_image_size, help="HxW (multiples of the patch size); default the model's")
+    p.add_argument("--split", type=float, nargs=3, default=[0.8, 0.1, 0.1], metavar=("TRAIN", "VAL", "TEST"),
+                   help="fractions of trajectories per split")
+    p.add_argument("--val-envs", nargs="*", default=[], help="environments for validation (instead of --split)")
+    p.add_argument("--test-envs", nargs="*", default=[], help="environments for test (instead of --split)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the split and of --max-segments")
+    p.add_argument("--max-segments", type=int, help="at most this many segments per split")
+    p.add_argument("--strict", action="store_true", help="stop on an unreadable image instead of skipping")
+    p.add_argument("--rank", type=int, default=int(os.environ.get("RANK", 0)), help="this process (torchrun sets it)")
+    p.add_argument("--world-size", type=int, default=int(os.environ.get("WORLD_SIZE", 1)), help="processes")
+    return p
+
+
+def _verify(root: Path, console: Console) -> int:
+    cache = Cache(root)
+    bad = cache.verify_all()
+    shards = sum(len(cache.shards(s)) for s in cache.manifest["splits"])
+    if not bad:
+        console.print(f"[green]ok[/green]: {shards} shards of {root} match their manifest checksums")
+        return 0
+    for shard, reason in bad:
+        console.print(f"[red]bad[/red] {shard.path.name}: {reason}")
+    console.print(f"{len(bad)} of {shards} shards are bad; delete them and their manifest entries, then re-run come-cache")
+    return 1
+
+
+def _report(summary: BuildSummary, out: Path, console: Console) -> None:
+    table = Table(title=f"come-cache: {out}", show_header=False)
+    rate = summary.frames / summary.seconds if summary.seconds else 0.0
+    table.add_row("segments written now", str(summary.written))
+    table.add_row("segments already cached (resumed)", str(summary.resumed))
+    table.add_row("segments skipped", str(len(summary.skipped)))
+    table.add_row("shards", str(summary.shards))
+    table.add_row("bytes", f"{summary.bytes:,}")
+    table.add_row("frames/s", f"{rate:.2f}")
+    table.add_row("complete", "yes" if summary.complete else "no")
+    console.print(table)
+    for item in summary.skipped:
+        console.print(f"  skipped {item['key']}: {item['reason']}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit status (0 ok, 1 failed verification, 2 bad input)."""
+    args = _parser().parse_args(argv)
+    console = Console(stderr=True)
+    try:
+        if args.verify:
+            return _verify(args.verify, console)
+        if args.data is None or args.out is None:
+            _parser().error("--data and --out are required to build a cache (or use --verify DIR)")
+        cfg = BuildConfig(
+            data=args.data, out=args.out, model=args.model, checkpoint=args.checkpoint, layers=args.layer,
+            targets=args.target, layout=args.layout, camera=args.camera, format=args.format,
+            shard_bytes=args.shard_size, feature_dtype=args.feature_dtype, device=args.device,
+            batch_size=args.batch_size, workers=args.workers, segment_length=args.segment_length,
+            frame_step=args.frame_step, image_size=args.image_size, split=tuple(args.split),
+            val_envs=args.val_envs, test_envs=args.test_envs, seed=args.seed, max_segments=args.max_segments,
+            strict=args.strict, rank=args.rank, world_size=args.world_size,
+        )
+        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[rate]:.2f} frames/s"), TimeElapsedColumn(), TimeRemainingColumn())
+        with Progress(*columns, console=console, transient=False) as bar:
+            task = bar.add_task("segments", total=None, rate=0.0)
+
+            def progress(done: int, total: int, key: str) -> None:
+                elapsed = bar.tasks[task].elapsed or 1e-9
+                bar.update(task, completed=done, total=total, rate=done * cfg.segment_length / elapsed)
+
+            summary = build_cache(cfg, progress)
+        _report(summary, cfg.out, console)
+        return 0
+    except (CacheError, ValueError, FileNotFoundError, RuntimeError, OSError) as err:
+        console.print(f"[red]come-cache: error:[/red] {err}")
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,186 @@
+"""`come-cache` on generated TartanAir-layout data with the tiny VGGT preset."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from come_distill.backbones import build
+from come_distill.cache.builder import BuildConfig, build_cache, plan_segments, pool_per_patch
+from come_distill.cache.cli import main as come_cache
+from come_distill.data.cache_format import read_manifest
+from come_distill.data.cache_reader import Cache, read_shard
+from come_distill.data.cache_writer import CacheSettingsError
+from come_distill.data.images import SegmentFrames
+from come_distill.data.sources import LayoutError
+from come_distill.synthetic import generate_dataset
+
+SIZE = (112, 140)  # 8 x 10 patches
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tartanair")
+    generate_dataset(root, envs=("abandonedfactory", "neighborhood", "seasidetown"), trajectories_per_env=2,
+                     frames=8, size=(96, 128), seed=0)
+    return root
+
+
+def config(dataset, out, **kw) -> BuildConfig:
+    base = dict(data=dataset, out=out, model="vggt-tiny", layers=(2, 4), targets=("depth", "point"),
+                image_size=SIZE, segment_length=4, workers=0, shard_bytes=150_000, device="cpu")
+    return BuildConfig(**{**base, **kw})
+
+
+def all_samples(root) -> dict[str, dict]:
+    cache = Cache(root)
+    fields = (*(f"l{x}" for x in cache.layers), *(f"{t}_conf" for t in cache.targets), "thumb", "meta")
+    out = {}
+    for split in cache.manifest["splits"]:
+        for shard in cache.shards(split):
+            for s in read_shard(shard.path, cache.format, fields):
+                out[s["__key__"]] = {**s, "split": split}
+    return out
+
+
+@pytest.fixture(scope="module")
+def reference_build(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("caches") / "full"
+    summary = build_cache(config(dataset, out))
+    return out, summary
+
+
+def test_cache_holds_the_teachers_features_and_pooled_confidence(dataset, reference_build):
+    out, summary = reference_build
+    assert summary.complete and summary.written == 12 and not summary.skipped
+    m = read_manifest(out)
+    assert m["layers"] == [2, 4] and m["grid"] == [8, 10] and m["targets"] == ["depth", "point"]
+    assert m["backbone"]["name"] == "vggt-tiny" and m["source"]["dataset"] == "tartanair_v1"
+    samples = all_samples(out)
+    assert len(samples) == 12
+    splits = {}
+    for key, s in samples.items():
+        splits.setdefault(s["split"], set()).add(key.rsplit("/", 1)[0])
+    assert not (splits["train"] & splits["val"]) and not (splits["train"] & splits["test"])  # by trajectory
+
+    _, segments = plan_segments(config(dataset, out))
+    seg = segments["val"][0]
+    images = SegmentFrames([seg], SIZE, 14)[0]["images"][None]
+    teacher = build("vggt-tiny", targets=["depth", "point"])
+    ref = teacher(images, layers=[2, 4], targets=["depth", "point"])
+    got = samples[seg.key]
+    assert got["l4"].dtype == np.float16 and got["l4"].shape == (4, 8, 10, teacher.feature_dim)
+    np.testing.assert_allclose(got["l4"], ref.features[4][0].numpy(), rtol=2e-3, atol=2e-3)
+    np.testing.assert_allclose(got["l2"], ref.features[2][0].numpy(), rtol=2e-3, atol=2e-3)
+    pooled = pool_per_patch(ref.confidence["depth"], 14)[0].numpy()
+    np.testing.assert_allclose(got["depth_conf"], pooled, rtol=1e-5)
+    assert got["meta"]["frames"] == [str(p) for p in seg.frames]
+
+
+def test_interrupted_build_resumes_to_exactly_the_same_samples(dataset, reference_build, tmp_path):
+    full, _ = reference_build
+    out = tmp_path / "resumed"
+
+    class Crash(Exception):
+        pass
+
+    def crash_after(n):
+        def progress(done, total, key):
+            if done >= n:
+                raise Crash
+        return progress
+
+    for n in (3, 7):
+        with pytest.raises(Crash):
+            build_cache(config(dataset, out), crash_after(n))
+        assert not any(p.name.endswith(".tmp") for p in out.iterdir())
+    summary = build_cache(config(dataset, out))
+    assert summary.resumed > 0 and summary.complete
+    a, b = all_samples(full), all_samples(out)
+    assert sorted(a) == sorted(b)
+    for key in a:
+        assert a[key]["l4"].tobytes() == b[key]["l4"].tobytes()
+        assert a[key]["depth_conf"].tobytes() == b[key]["depth_conf"].tobytes()
+    assert [s["sha256"] for s in read_manifest(full)["splits"]["train"]["shards"]] == [
+        s["sha256"] for s in read_manifest(out)["splits"]["train"]["shards"]
+    ]
+    assert Cache(out).verify_all() == []
+    again = build_cache(config(dataset, out))
+    assert again.written == 0 and again.resumed == 12
+
+
+def test_other_settings_against_an_existing_cache_are_refused(dataset, reference_build):
+    full, _ = reference_build
+    with pytest.raises(CacheSettingsError, match="segment_length: cache has 4, this run asks for 2"):
+        build_cache(config(dataset, full, segment_length=2))
+
+
+def test_ranks_write_disjoint_shards_listed_in_one_manifest(dataset, reference_build, tmp_path):
+    full, _ = reference_build
+    out = tmp_path / "ddp"
+    for rank in (0, 1):
+        build_cache(config(dataset, out, rank=rank, world_size=2))
+    m = read_manifest(out)
+    assert m["complete"] and m["ranks"] == 2
+    assert sorted(all_samples(out)) == sorted(all_samples(full))
+
+
+def test_hdf5_cache_has_the_same_samples(dataset, reference_build, tmp_path):
+    full, _ = reference_build
+    out = tmp_path / "h5"
+    build_cache(config(dataset, out, format="h5"))
+    a, b = all_samples(full), all_samples(out)
+    assert sorted(a) == sorted(b)
+    key = sorted(a)[0]
+    assert a[key]["l2"].tobytes() == b[key]["l2"].tobytes()
+
+
+def test_unreadable_images_are_skipped_and_reported_or_fatal_with_strict(dataset, tmp_path):
+    data = tmp_path / "data"
+    generate_dataset(data, envs=("abandonedfactory", "neighborhood", "seasidetown"), trajectories_per_env=1,
+                     frames=8, size=(96, 128), seed=1)
+    frame = sorted((data / "neighborhood").rglob("*_left.png"))[5]
+    frame.write_bytes(frame.read_bytes()[:100])  # truncated
+    summary = build_cache(config(data, tmp_path / "c", layers=(4,), targets=("depth",)))
+    assert len(summary.skipped) == 1 and frame.name in summary.skipped[0]["reason"]
+    assert summary.skipped[0]["key"] == "neighborhood/Easy/P000/000004"
+    assert "neighborhood/Easy/P000/000004" not in all_samples(tmp_path / "c")
+    with pytest.raises(RuntimeError, match="--strict"):
+        build_cache(config(data, tmp_path / "strict", layers=(4,), targets=("depth",), strict=True))
+
+
+def test_bad_input_gives_clear_errors_and_writes_nothing(dataset, tmp_path):
+    out = tmp_path / "never"
+    with pytest.raises(ValueError, match=r"outside 1\.\.\d+"):
+        build_cache(config(dataset, out, layers=(99,)))
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(LayoutError, match="tartanair_v1"):
+        build_cache(config(empty, out))
+    with pytest.raises(ValueError, match="multiple of the patch size"):
+        build_cache(config(dataset, out, image_size=(100, 140)))
+    other = tmp_path / "other.pt"
+    torch.save({"aggregator.camera_token": torch.zeros(1, 2, 1, 7)}, other)
+    with pytest.raises(Exception, match="architecture|missing"):
+        build_cache(config(dataset, out, checkpoint=str(other)))
+    assert not out.exists()
+
+
+def test_command_line_builds_verifies_and_reports(dataset, tmp_path, capsys):
+    out = tmp_path / "cli"
+    args = ["--model", "vggt-tiny", "--layer", "4", "--data", str(dataset), "--out", str(out),
+            "--image-size", "112x140", "--segment-length", "4", "--workers", "0", "--device", "cpu"]
+    assert come_cache(args) == 0
+    assert "segments written now" in capsys.readouterr().err
+    assert come_cache(["--verify", str(out)]) == 0
+    shard = Cache(out).shards("train")[0].path
+    data = bytearray(shard.read_bytes())
+    data[-2000] ^= 1
+    shard.write_bytes(bytes(data))
+    assert come_cache(["--verify", str(out)]) == 1
+    assert shard.name in capsys.readouterr().err
+    assert come_cache([*args[:-2], "--device", "cpu", "--layer", "40"]) == 2
+    assert "outside" in capsys.readouterr().err
