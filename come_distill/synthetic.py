@@ -55,10 +55,12 @@ _LIGHTS = {  # sun elevation range (deg), sun colour, ambient, sky horizon, sky 
 }
 _PATTERNS = ("noise", "bricks", "tiles", "stripes")
 _TILE = 16  # texture units in one baked tile: every pattern repeats with this period
-_TEXELS = 16  # texels per texture unit at full resolution
+_TEXELS = 32  # texels per texture unit at full resolution
 _SIDE = _TILE * _TEXELS
 _LEVELS = _SIDE.bit_length()  # mip levels, _SIDE down to 1 texel a side
 _LEVEL_OFFSETS = np.cumsum([0] + [(_SIDE >> level) ** 2 for level in range(_LEVELS - 1)]).astype(np.int32)
+_DETAIL = 8  # frequency of the fine-grain noise layer, relative to an object's texture
+_BAYER = (np.array([[0, 8, 2, 10], [12, 4, 14, 6], [3, 11, 1, 9], [15, 7, 13, 5]], np.float32) + 0.5) / 16
 _PER_PATTERN = int(sum((_SIDE >> level) ** 2 for level in range(_LEVELS)))
 
 
@@ -189,7 +191,7 @@ def make_scene(env: str, seed: int = 0, extent: float = 20.0) -> Scene:
     pattern[0] = rng.choice([0, 2])  # ground: plain noise or paving
     scale = rng.uniform(0.5, 2.0, size=n)
     scale[0] = rng.uniform(1.5, 3.0)  # ground: finer detail, it is seen close up
-    tone[0] = np.maximum(tone[0], 0.5)
+    tone[0] *= rng.uniform(0.55, 0.85) / tone[0].max()  # ground: not too dark
     elevation, azimuth = np.radians(rng.uniform(*elevation_range)), rng.uniform(0.0, 2 * np.pi)
     sun = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), -np.sin(elevation)])
     tint = rng.uniform(0.97, 1.03, size=3)
@@ -296,7 +298,7 @@ def _pixel_rects(
     return np.clip(rects, 0, [height, height, width, width]).astype(np.int64)
 
 
-def _tile_noise(rng: np.random.Generator, octaves: int = 4) -> np.ndarray:
+def _tile_noise(rng: np.random.Generator, octaves: int = 5) -> np.ndarray:
     """Tileable fractal value noise ``[_SIDE, _SIDE]`` in [0, 1], ``octaves`` doublings from 1 cycle per unit."""
     coords = (np.arange(_SIDE, dtype=np.float32) + 0.5) / _TEXELS
     value = np.zeros((_SIDE, _SIDE), np.float32)
@@ -310,7 +312,7 @@ def _tile_noise(rng: np.random.Generator, octaves: int = 4) -> np.ndarray:
         f = f * f * (3 - 2 * f)
         top = lattice[i0][:, i0] + (lattice[i0][:, i1] - lattice[i0][:, i0]) * f[None, :]
         bottom = lattice[i1][:, i0] + (lattice[i1][:, i1] - lattice[i1][:, i0]) * f[None, :]
-        value += 0.5**octave * (top + (bottom - top) * f[:, None])
+        value += 0.7**octave * (top + (bottom - top) * f[:, None])  # rough: fine octaves keep weight
     return np.clip(0.5 + 0.2 * (value - value.mean()) / value.std(), 0.0, 1.0)
 
 
@@ -336,10 +338,20 @@ def _bake_textures(rng: np.random.Generator) -> np.ndarray:
     return np.concatenate(levels).astype(np.float32)
 
 
-def _texture(texture: np.ndarray, pattern: np.ndarray, u: np.ndarray, v: np.ndarray, texels: np.ndarray) -> np.ndarray:
-    """Trilinear (mip-mapped) texture value in [0, 1] at (``u``, ``v``) for a footprint of ``texels`` per pixel."""
+def _texture(
+    texture: np.ndarray,
+    pattern: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    texels: np.ndarray,
+    dither: np.ndarray | None = None,
+) -> np.ndarray:
+    """Mip-mapped texture value in [0, 1] at (``u``, ``v``) for a footprint of ``texels`` per pixel.
+
+    Trilinear, or with ``dither`` (per point, in [0, 1)) one bilinear sample of a level
+    chosen by dithering between the two nearest, at half the cost.
+    """
     lod = np.minimum(np.log2(np.maximum(texels, np.float32(1))), np.float32(_LEVELS - 1))
-    low = lod.astype(np.int32)
     base = pattern.astype(np.int32) * _PER_PATTERN
 
     def bilinear(level: np.ndarray) -> np.ndarray:
@@ -359,6 +371,9 @@ def _texture(texture: np.ndarray, pattern: np.ndarray, u: np.ndarray, v: np.ndar
         top = a + (b - a) * fx
         return top + (c + (d - c) * fx - top) * fy
 
+    if dither is not None:
+        return bilinear(np.minimum(lod + dither, np.float32(_LEVELS - 1)).astype(np.int32))
+    low = lod.astype(np.int32)
     near = bilinear(low)
     return near + (bilinear(np.minimum(low + 1, _LEVELS - 1)) - near) * (lod - low)
 
@@ -456,7 +471,11 @@ def render(scene: Scene, position: np.ndarray, rotation: np.ndarray, size: tuple
     cosine = np.abs(normal[0] * d[0] + normal[1] * d[1] + normal[2] * d[2]) / norm
     scale = scene.scale[o]
     texels = distance / focal / np.maximum(cosine, np.float32(0.2)) * (scale * _TEXELS)
-    value = _texture(scene.texture, scene.pattern[o], u * scale + scene.offset[o, 0], v * scale + scene.offset[o, 1], texels)
+    u, v = u * scale + scene.offset[o, 0], v * scale + scene.offset[o, 1]
+    value = _texture(scene.texture, scene.pattern[o], u, v, texels)
+    dither = np.tile(_BAYER, (height // 4 + 1, width // 4 + 1))[:height, :width].ravel()[idx]
+    detail = _texture(scene.texture, np.zeros_like(o), u * _DETAIL, v * _DETAIL, texels * _DETAIL, dither)
+    value = np.clip(value + 0.6 * (detail - 0.5), 0.0, 1.0)  # fine grain, gone where pixels are too coarse for it
     sun = np.clip(normal[0] * scene.sun[0] + normal[1] * scene.sun[1] + normal[2] * scene.sun[2], 0.0, 1.0)
     clear = np.exp(-distance / scene.fog)
     haze = 1 - clear
