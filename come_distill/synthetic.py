@@ -105,7 +105,15 @@ def _street(rng: np.random.Generator, x0: float, x1: float) -> tuple[list, list]
         while x < x1 + 60.0:
             length = rng.uniform(5.0, 14.0)
             inner = _LANE + rng.uniform(1.0, 3.0)
-            _add_box(boxes, x, x + length, side * inner, side * (inner + rng.uniform(4.0, 10.0)), -rng.uniform(4.0, 16.0), 0.0)
+            _add_box(
+                boxes,
+                x,
+                x + length,
+                side * inner,
+                side * (inner + rng.uniform(4.0, 10.0)),
+                -rng.uniform(4.0, 16.0),
+                0.0,
+            )
             x += length + rng.choice([0.0, rng.uniform(1.0, 4.0)])
         x = x0 - 40.0 + rng.uniform(0.0, 6.0)
         while x < x1 + 60.0:
@@ -125,11 +133,21 @@ def _field(rng: np.random.Generator, x0: float, x1: float) -> tuple[list, list]:
     for _ in range(3):  # blocks across the corridor, beyond where the cameras go
         x = x1 + rng.uniform(12.0, 30.0)
         y = rng.uniform(-_LANE, _LANE)
-        _add_box(boxes, x, x + rng.uniform(1.0, 3.0), y - rng.uniform(1.0, 3.0), y + rng.uniform(1.0, 3.0), -rng.uniform(1.0, 4.0), 0.0)
+        _add_box(
+            boxes,
+            x,
+            x + rng.uniform(1.0, 3.0),
+            y - rng.uniform(1.0, 3.0),
+            y + rng.uniform(1.0, 3.0),
+            -rng.uniform(1.0, 4.0),
+            0.0,
+        )
     for _ in range(4):  # far buildings or hills on the horizon
         x, y = rng.uniform(x0 + 40.0, x1 + 120.0), rng.uniform(-80.0, 80.0)
         if abs(y) > _LANE + 10.0:
-            _add_box(boxes, x, x + rng.uniform(10.0, 30.0), y, y + rng.uniform(10.0, 30.0), -rng.uniform(6.0, 20.0), 0.0)
+            _add_box(
+                boxes, x, x + rng.uniform(10.0, 30.0), y, y + rng.uniform(10.0, 30.0), -rng.uniform(6.0, 20.0), 0.0
+            )
     side = rng.choice([-1.0, 1.0])
     y_fence = side * (_LANE + 0.3)
     x = x0 - 20.0
@@ -139,7 +157,14 @@ def _field(rng: np.random.Generator, x0: float, x1: float) -> tuple[list, list]:
     for height in (0.5, 1.0):
         _add_box(boxes, x0 - 20.0, x, y_fence - 0.02, y_fence + 0.02, -height - 0.04, -height)
     for _ in range(int(rng.integers(6, 12))):
-        poles.append((rng.uniform(x0 - 20.0, x1 + 40.0), -side * rng.uniform(_LANE + 1.0, _LANE + 15.0), rng.uniform(0.12, 0.3), rng.uniform(3.0, 8.0)))
+        poles.append(
+            (
+                rng.uniform(x0 - 20.0, x1 + 40.0),
+                -side * rng.uniform(_LANE + 1.0, _LANE + 15.0),
+                rng.uniform(0.12, 0.3),
+                rng.uniform(3.0, 8.0),
+            )
+        )
     return boxes, poles
 
 
@@ -221,7 +246,12 @@ def _quaternions(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.nda
     cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
     cr, sr = np.cos(roll / 2), np.sin(roll / 2)
     return np.stack(
-        [sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy],
+        [
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+            cr * cp * cy + sr * sp * sy,
+        ],
         axis=-1,
     )
 
@@ -252,7 +282,11 @@ def camera_path(frames: int, extent: float, rng: np.random.Generator, hard: bool
 
     def wobble(amplitude: float) -> np.ndarray:
         """A slow sinusoid of random period and phase."""
-        return amplitude * rng.uniform(0.5, 1.0) * np.sin(2 * np.pi * s / rng.uniform(6.0, 15.0) + rng.uniform(0, 2 * np.pi))
+        return (
+            amplitude
+            * rng.uniform(0.5, 1.0)
+            * np.sin(2 * np.pi * s / rng.uniform(6.0, 15.0) + rng.uniform(0, 2 * np.pi))
+        )
 
     yaw = np.arctan2(dy, forward) + wobble(look)
     pitch = rng.uniform(-0.12, 0.02) + wobble(tilt)
@@ -322,7 +356,9 @@ def _bake_textures(rng: np.random.Generator) -> np.ndarray:
     v, u = np.meshgrid(*((np.arange(_SIDE, dtype=np.float32) + 0.5) / _TEXELS,) * 2, indexing="ij")
     row = np.floor(v)
     along = u / 2 + 0.5 * (row % 2)
-    shade = rng.random((_TILE, _TILE // 2), dtype=np.float32)[row.astype(int), np.floor(along).astype(int) % (_TILE // 2)]
+    shade = rng.random((_TILE, _TILE // 2), dtype=np.float32)[
+        row.astype(int), np.floor(along).astype(int) % (_TILE // 2)
+    ]
     mortar = (along - np.floor(along) < 0.06) | (v - row < 0.1)
     motifs = {
         "bricks": np.where(mortar, 0.05, 0.35 + 0.5 * shade),
@@ -387,7 +423,9 @@ def _intersect(
     cx, cy, radius, tall = scene.poles.T
     bounds_lo = np.concatenate([scene.box_lo, np.stack([cx - radius, cy - radius, -tall], axis=-1)])
     bounds_hi = np.concatenate([scene.box_hi, np.stack([cx + radius, cy + radius, 0 * tall], axis=-1)])
-    rects = [(slice(r0, r1), slice(c0, c1)) for r0, r1, c0, c1 in _pixel_rects(bounds_lo, bounds_hi, origin, rotation, size)]
+    rects = [
+        (slice(r0, r1), slice(c0, c1)) for r0, r1, c0, c1 in _pixel_rects(bounds_lo, bounds_hi, origin, rotation, size)
+    ]
     with np.errstate(divide="ignore", invalid="ignore"):
         inverse = 1.0 / dx, 1.0 / dy, 1.0 / dz
         t_best = np.where(dz > 0, -origin[2] / dz, np.inf).astype(np.float32)  # the ground plane z = 0
@@ -448,8 +486,10 @@ def _surfaces(
     return normal, u, v
 
 
-def render(scene: Scene, position: np.ndarray, rotation: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """RGB uint8 ``[H, W, 3]`` and z-depth float32 ``[H, W]`` seen from a camera at ``position`` turned by ``rotation``."""
+def render(
+    scene: Scene, position: np.ndarray, rotation: np.ndarray, size: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """RGB uint8 ``[H, W, 3]`` and z-depth float32 ``[H, W]`` from a camera at ``position``, turned by ``rotation``."""
     height, width = size
     focal = width / 2
     origin = np.asarray(position, np.float32)
@@ -503,9 +543,13 @@ def generate_dataset(
     height, width = size
     if height < 1 or width < 1 or frames < 1 or trajectories_per_env < 1 or seed < 0:
         raise ValueError("size, frames and trajectories_per_env must be positive and seed non-negative")
-    bad = [e for e in envs if not e or "/" in e or e.startswith(".")] + [d for d in difficulties if d not in DIFFICULTIES]
+    bad = [e for e in envs if not e or "/" in e or e.startswith(".")] + [
+        d for d in difficulties if d not in DIFFICULTIES
+    ]
     if bad or len(set(envs)) != len(envs):
-        raise ValueError(f"envs must be distinct folder names and difficulties among {DIFFICULTIES}; bad: {bad or 'duplicates'}")
+        raise ValueError(
+            f"envs must be distinct folder names and difficulties among {DIFFICULTIES}; bad: {bad or 'duplicates'}"
+        )
     extent = (frames - 1) * _MAX_SPEED
     written = []
     for env in envs:

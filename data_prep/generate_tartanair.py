@@ -9,7 +9,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from come_distill.synthetic import DIFFICULTIES, ENV_NAMES, generate_dataset  # noqa: E402
+from come_distill.synthetic import DIFFICULTIES, ENV_NAMES, generate_dataset
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -56,7 +56,9 @@ def main(argv: list[str] | None = None) -> None:
         difficulties=args.difficulties,
         seed=args.seed,
     )
-    print(f"wrote {len(folders)} trajectories x {args.frames} frames to {args.out} in {time.perf_counter() - start:.1f} s")
+    print(
+        f"wrote {len(folders)} trajectories x {args.frames} frames to {args.out} in {time.perf_counter() - start:.1f} s"
+    )
 
 
 if __name__ == "__main__":

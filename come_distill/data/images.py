@@ -67,7 +67,7 @@ def _cover_crop(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if (rh, rw) != (h, w):
         img = np.asarray(Image.fromarray(img).resize((rw, rh), RESAMPLE))
     top, left = (rh - height) // 2, (rw - width) // 2
-    return np.ascontiguousarray(img[top : top + height, left : left + width])
+    return np.array(img[top : top + height, left : left + width])  # a writable, contiguous copy
 
 
 def _to_tensor(img: np.ndarray) -> torch.Tensor:

@@ -31,6 +31,7 @@ import os
 import re
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from itertools import pairwise
 from pathlib import Path
 from typing import Literal, TypeVar, get_args
 
@@ -237,7 +238,7 @@ def find_trajectories(
     else:
         found = _tartanair_trajectories(path, layout, camera or DEFAULT_CAMERAS[layout])
     found.sort(key=lambda t: t.key)
-    duplicates = sorted({a.key for a, b in zip(found, found[1:]) if a.key == b.key})
+    duplicates = sorted({a.key for a, b in pairwise(found) if a.key == b.key})
     if duplicates:
         raise LayoutError(f"trajectory keys occur more than once under {path}: {', '.join(duplicates)}")
     return found
@@ -299,7 +300,9 @@ def split_trajectories(
     are at least as many trajectories as such splits. Each split is sorted by key.
     """
     if len(fractions) != len(SPLITS) or any(f < 0 for f in fractions) or abs(sum(fractions) - 1) > 1e-6:
-        raise ValueError(f"fractions must be three non-negative numbers (train, val, test) summing to 1, got {fractions}")
+        raise ValueError(
+            f"fractions must be three non-negative numbers (train, val, test) summing to 1, got {fractions}"
+        )
     order = _seeded_order(trajectories, lambda t: t.key, seed)
     result: dict[str, list[Trajectory]] = {}
     start = 0
@@ -309,9 +312,7 @@ def split_trajectories(
     return result
 
 
-def split_by_env(
-    trajectories: Iterable[Trajectory], envs: Mapping[str, Sequence[str]]
-) -> dict[str, list[Trajectory]]:
+def split_by_env(trajectories: Iterable[Trajectory], envs: Mapping[str, Sequence[str]]) -> dict[str, list[Trajectory]]:
     """Train/val/test by environment: ``envs`` names the val and test envs, the rest train."""
     trajectories = sorted(trajectories, key=lambda t: t.key)
     unknown_splits = set(envs) - {"val", "test"}
