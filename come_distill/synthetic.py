@@ -64,7 +64,7 @@ _BAYER = (np.array([[0, 8, 2, 10], [12, 4, 14, 6], [3, 11, 1, 9], [15, 7, 13, 5]
 _PER_PATTERN = int(sum((_SIDE >> level) ** 2 for level in range(_LEVELS)))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Scene:
     """Geometry, materials and light of one env; object 0 is the ground, then boxes, then poles."""
 

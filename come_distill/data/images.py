@@ -1,7 +1,7 @@
 """Frames from disk to model input: decode, cover-resize and centre-crop, thumbnails, a Dataset of segments.
 
 Geometry (DESIGN.md): a frame is scaled, keeping its aspect ratio, until it covers
-the target size, then centre-cropped (an odd surplus puts the extra pixel on the
+the target size, then centre-cropped (an odd surplus loses its extra pixel at the
 bottom/right). Scaling uses PIL's bicubic filter, which widens its support when it
 shrinks and so antialiases; it works on uint8, so values stay in [0, 255].
 Thumbnails are cut from the already cropped frame, so they show exactly what the
