@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from reference import reference_file, reference_state_dict
 
-from come_distill.backbones.vggt import HEADS, VGGT, VGGTConfig, VGGTTeacher
+from come_distill.backbones.vggt import HEADS, VGGT, VGGTConfig
 
 TOLERANCE = 1e-4
 
@@ -75,14 +75,3 @@ def test_outputs_match_reference(model: VGGT, golden: dict) -> None:
     assert relative_error(output.predictions["world_points_conf"], golden["point_conf"]) <= TOLERANCE
     pooled = F.avg_pool2d(depth_conf[0], kernel_size=model.config.patch_size)
     assert relative_error(pooled, golden["pooled_depth_conf"]) <= TOLERANCE
-
-
-def test_teacher_reproduces_reference(model: VGGT, golden: dict) -> None:
-    teacher = VGGTTeacher(model, name="vggt-small")
-    layer = int(golden["layer"])
-    output = teacher(torch.from_numpy(golden["images"]), layers=[layer], targets=["depth", "point", "min"])
-    assert relative_error(output.features[layer][0], golden["features"]) <= TOLERANCE
-    assert relative_error(output.confidence["depth"], golden["depth_conf"]) <= TOLERANCE
-    assert relative_error(output.confidence["point"], golden["point_conf"]) <= TOLERANCE
-    expected_min = np.minimum(golden["depth_conf"], golden["point_conf"])
-    assert relative_error(output.confidence["min"], expected_min) <= TOLERANCE

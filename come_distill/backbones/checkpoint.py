@@ -98,7 +98,9 @@ def resolve_checkpoint(source: str | os.PathLike[str]) -> Path:
     text = str(source)
     if _HF_REPO_ID.match(text) and not text.endswith(_SUFFIXES):
         return _download(text)
-    raise FileNotFoundError(f"checkpoint {text!r} does not exist (expected a file, a directory or a Hugging Face repo id)")
+    raise FileNotFoundError(
+        f"checkpoint {text!r} does not exist (expected a file, a directory or a Hugging Face repo id)"
+    )
 
 
 def read_state_dict(path: str | os.PathLike[str]) -> dict[str, Tensor]:

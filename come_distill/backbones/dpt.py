@@ -39,8 +39,12 @@ def uv_embedding(height: int, width: int, channels: int, aspect_ratio: float, li
     """
     diagonal = (aspect_ratio**2 + 1.0) ** 0.5
     span_u, span_v = aspect_ratio / diagonal, 1.0 / diagonal
-    u = torch.linspace(-span_u * (width - 1) / width, span_u * (width - 1) / width, width, dtype=like.dtype, device=like.device)
-    v = torch.linspace(-span_v * (height - 1) / height, span_v * (height - 1) / height, height, dtype=like.dtype, device=like.device)
+    u = torch.linspace(
+        -span_u * (width - 1) / width, span_u * (width - 1) / width, width, dtype=like.dtype, device=like.device
+    )
+    v = torch.linspace(
+        -span_v * (height - 1) / height, span_v * (height - 1) / height, height, dtype=like.dtype, device=like.device
+    )
     half = channels // 2
     omega = 1.0 / 100.0 ** (torch.arange(half // 2, dtype=torch.float64, device=like.device) / (half / 2.0))
 
@@ -135,7 +139,9 @@ class DPTHead(nn.Module):
         )
         self.scratch = nn.Module()
         for index, channels in enumerate(out_channels, start=1):
-            setattr(self.scratch, f"layer{index}_rn", nn.Conv2d(channels, features, kernel_size=3, padding=1, bias=False))
+            setattr(
+                self.scratch, f"layer{index}_rn", nn.Conv2d(channels, features, kernel_size=3, padding=1, bias=False)
+            )
         for index in range(1, 5):
             setattr(self.scratch, f"refinenet{index}", FeatureFusionBlock(features, has_residual=index != 4))
         self.scratch.output_conv1 = nn.Conv2d(features, features // 2, kernel_size=3, padding=1)
@@ -158,8 +164,11 @@ class DPTHead(nn.Module):
         """
         frames = next(iter(tokens.values())).shape[1]
         chunk = self.frames_chunk_size if 0 < self.frames_chunk_size < frames else frames
-        results = [self._forward_frames(tokens, image_size, start, min(start + chunk, frames)) for start in range(0, frames, chunk)]
-        predictions, confidences = zip(*results)
+        results = [
+            self._forward_frames(tokens, image_size, start, min(start + chunk, frames))
+            for start in range(0, frames, chunk)
+        ]
+        predictions, confidences = zip(*results, strict=True)
         return torch.cat(predictions, dim=1), torch.cat(confidences, dim=1)
 
     def _forward_frames(

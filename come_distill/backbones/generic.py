@@ -128,12 +128,14 @@ class GenericTeacher(Teacher):
 
         features = {}
         for layer in layers:
+            if layer not in captured:
+                raise RuntimeError(f"block {layer} of {self.name} did not run during run(model, images)")
             tokens = captured[layer]
-            expected = (batch * frames, self.num_prefix_tokens + grid[0] * grid[1])
-            if tuple(tokens.shape[:2]) != expected:
+            rows, columns = batch * frames, self.num_prefix_tokens + grid[0] * grid[1]
+            if tuple(tokens.shape[:2]) != (rows, columns):
                 raise ValueError(
-                    f"block {layer} of {self.name} output {list(tokens.shape)}; expected [{expected[0]}, "
-                    f"{expected[1]}, C] (B*S frames, {self.num_prefix_tokens} prefix + {grid[0]}x{grid[1]} patch tokens)"
+                    f"block {layer} of {self.name} output {list(tokens.shape)}; expected [{rows}, {columns}, C] "
+                    f"(B*S frames, {self.num_prefix_tokens} prefix + {grid[0]}x{grid[1]} patch tokens)"
                 )
             features[layer] = tokens[:, self.num_prefix_tokens :].reshape(batch, frames, *grid, -1)
 

@@ -143,7 +143,9 @@ class Teacher(nn.Module, ABC):
         height, width = images.shape[-2:]
         if height % self.patch_size or width % self.patch_size:
             raise ValueError(f"image size {height}x{width} is not a multiple of the patch size {self.patch_size}")
-        base = tuple(dict.fromkeys(t for target in targets for t in (("depth", "point") if target == "min" else (target,))))
+        base = tuple(
+            dict.fromkeys(t for target in targets for t in (("depth", "point") if target == "min" else (target,)))
+        )
         with torch.no_grad():
             features, confidence = self.compute(images.float(), layers, base)
             if "min" in targets:

@@ -110,7 +110,9 @@ class VGGTConfig:
             raise ValueError(f"depth {self.depth} is not divisible by aa_block_size {self.aa_block_size}")
         outside = [index for index in self.head_intermediate_layers if not 0 <= index < self.depth]
         if outside:
-            raise ValueError(f"head_intermediate_layers {outside} are outside 0..{self.depth - 1} (aggregator depth {self.depth})")
+            raise ValueError(
+                f"head_intermediate_layers {outside} are outside 0..{self.depth - 1} (aggregator depth {self.depth})"
+            )
 
     @property
     def encoder_size(self) -> tuple[int, int, int]:
@@ -126,18 +128,18 @@ class VGGTConfig:
 
 
 #: The ``vggt-tiny`` preset (1.5 M parameters): same code as VGGT-1B, for tests and the quick start.
-VGGT_TINY: dict[str, Any] = dict(
-    img_size=224,
-    embed_dim=96,
-    encoder="custom",
-    encoder_depth=6,
-    encoder_heads=3,
-    depth=2,
-    num_heads=3,
-    head_features=16,
-    head_out_channels=(16, 32, 64, 64),
-    head_intermediate_layers=(0, 0, 1, 1),
-)
+VGGT_TINY: dict[str, Any] = {
+    "img_size": 224,
+    "embed_dim": 96,
+    "encoder": "custom",
+    "encoder_depth": 6,
+    "encoder_heads": 3,
+    "depth": 2,
+    "num_heads": 3,
+    "head_features": 16,
+    "head_out_channels": (16, 32, 64, 64),
+    "head_intermediate_layers": (0, 0, 1, 1),
+}
 
 
 def _first_frame_split(token: Tensor, batch: int, frames: int) -> Tensor:
@@ -240,7 +242,7 @@ class Aggregator(nn.Module):
                 for block in blocks[kind][group * size : (group + 1) * size]:
                     tokens = block(tokens, pos=positions[kind])
                     outputs[kind].append(tokens.reshape(batch, frames, num_tokens, dim))
-            for offset, (frame_out, global_out) in enumerate(zip(outputs["frame"], outputs["global"])):
+            for offset, (frame_out, global_out) in enumerate(zip(outputs["frame"], outputs["global"], strict=True)):
                 if group * size + offset in keep:
                     joined = torch.cat((frame_out, global_out), dim=-1)
                     aggregated[group * size + offset] = joined[:, :, self.patch_start_idx :]
@@ -304,7 +306,9 @@ class VGGT(nn.Module):
         heads = self.heads if heads is None else tuple(heads)
         unbuilt = [head for head in heads if head not in self.heads]
         if unbuilt:
-            raise ValueError(f"this VGGT was built without the {', '.join(unbuilt)} head(s) (built: {', '.join(self.heads)})")
+            raise ValueError(
+                f"this VGGT was built without the {', '.join(unbuilt)} head(s) (built: {', '.join(self.heads)})"
+            )
         modules: dict[str, DPTHead] = {head: self.get_submodule(f"{head}_head") for head in heads}  # type: ignore[misc]
         keep = {index for module in modules.values() for index in module.intermediate_layer_idx}
 
