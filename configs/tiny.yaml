@@ -1,6 +1,6 @@
 # A CPU run on the quick-start cache (vggt-tiny teacher, generated TartanAir-layout scenes).
 # Build the cache first (see README, "Quick start"):
-#   come-cache --model vggt-tiny --layer 4 --data quickstart/tartanair --out quickstart/cache
+#   come-quickstart   (or: come-cache --model vggt-tiny --layer 4 --segment-length 8 --data quickstart/tartanair --out quickstart/cache)
 seed_everything: 0
 trainer:
   accelerator: cpu
@@ -21,4 +21,4 @@ data:
   cache_dir: quickstart/cache
   target: depth
   batch_size: 4
-  num_workers: 1
+  num_workers: 0

@@ -16,7 +16,7 @@ from ..data.cache_format import FEATURE_DTYPES, FORMATS, TARGETS, CacheError
 from ..data.cache_reader import Cache
 from .builder import BuildConfig, BuildSummary, build_cache
 
-__all__ = ["main", "parse_size"]
+__all__ = ["build_with_progress", "main", "parse_size", "report"]
 
 _UNITS = {"": 1, "B": 1, "KB": 10**3, "MB": 10**6, "GB": 10**9, "KIB": 2**10, "MIB": 2**20, "GIB": 2**30}
 
@@ -86,7 +86,22 @@ def _verify(root: Path, console: Console) -> int:
     return 1
 
 
-def _report(summary: BuildSummary, out: Path, console: Console) -> None:
+def build_with_progress(cfg: BuildConfig, console: Console) -> BuildSummary:
+    """`build_cache` under a rich progress bar with frames/s and ETA."""
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("{task.fields[rate]:.2f} frames/s"), TimeElapsedColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=console) as bar:
+        task = bar.add_task("segments", total=None, rate=0.0)
+
+        def progress(done: int, total: int, key: str) -> None:
+            elapsed = bar.tasks[task].elapsed or 1e-9
+            bar.update(task, completed=done, total=total, rate=done * cfg.segment_length / elapsed)
+
+        return build_cache(cfg, progress)
+
+
+def report(summary: BuildSummary, out: Path, console: Console) -> None:
+    """The closing summary: segments written, resumed and skipped (with reasons), shards, bytes, speed."""
     table = Table(title=f"come-cache: {out}", show_header=False)
     rate = summary.frames / summary.seconds if summary.seconds else 0.0
     table.add_row("segments written now", str(summary.written))
@@ -119,17 +134,8 @@ def main(argv: list[str] | None = None) -> int:
             val_envs=args.val_envs, test_envs=args.test_envs, seed=args.seed, max_segments=args.max_segments,
             strict=args.strict, rank=args.rank, world_size=args.world_size,
         )
-        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.fields[rate]:.2f} frames/s"), TimeElapsedColumn(), TimeRemainingColumn())
-        with Progress(*columns, console=console, transient=False) as bar:
-            task = bar.add_task("segments", total=None, rate=0.0)
-
-            def progress(done: int, total: int, key: str) -> None:
-                elapsed = bar.tasks[task].elapsed or 1e-9
-                bar.update(task, completed=done, total=total, rate=done * cfg.segment_length / elapsed)
-
-            summary = build_cache(cfg, progress)
-        _report(summary, cfg.out, console)
+        summary = build_with_progress(cfg, console)
+        report(summary, cfg.out, console)
         return 0
     except (CacheError, ValueError, FileNotFoundError, RuntimeError, OSError) as err:
         console.print(f"[red]come-cache: error:[/red] {err}")

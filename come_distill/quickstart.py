@@ -1,0 +1,62 @@
+"""`come-quickstart`: generated TartanAir-layout scenes -> come-cache (vggt-tiny) -> come-train -> IoU table."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from rich.console import Console
+
+from .cache.builder import BuildConfig
+from .cache.cli import build_with_progress, report
+from .data.datamodule import CacheDataModule
+from .evaluate import evaluate_baselines, format_table
+from .synthetic import ENV_NAMES, generate_dataset
+from .training.cli import DistillCLI
+from .training.module import DistillModule
+
+__all__ = ["main"]
+
+LAYER = 4  # of the tiny preset's 6 encoder blocks: a middle layer, as 15 of 24 is for VGGT-1B
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the whole pipeline on the embedded default; every stage resumes if run again."""
+    p = argparse.ArgumentParser(prog="come-quickstart", description=__doc__)
+    p.add_argument("--out", type=Path, default=Path("quickstart"), help="working directory (default quickstart/)")
+    p.add_argument("--config", default="configs/tiny.yaml", help="come-train config for the CPU run")
+    p.add_argument("--envs", type=int, default=4, help="generated environments")
+    p.add_argument("--trajectories", type=int, default=3, help="trajectories per environment")
+    p.add_argument("--frames", type=int, default=32, help="frames per trajectory")
+    args = p.parse_args(argv)
+    console = Console()
+    data, cache = args.out / "tartanair", args.out / "cache"
+
+    if not data.exists():
+        console.rule("1/4 generating TartanAir-layout scenes")
+        generate_dataset(data, envs=ENV_NAMES[: args.envs], trajectories_per_env=args.trajectories,
+                         frames=args.frames, size=(480, 640), difficulties=("Easy",), seed=0)
+    console.rule("2/4 come-cache --model vggt-tiny")
+    cfg = BuildConfig(data=data, out=cache, model="vggt-tiny", layers=(LAYER,), segment_length=8, batch_size=2,
+                      workers=2, shard_bytes=64 << 20)
+    report(build_with_progress(cfg, console), cache, console)
+
+    console.rule("3/4 come-train fit --config " + args.config)
+    common = ["--config", args.config, "--data.cache_dir", str(cache), "--trainer.default_root_dir", str(args.out / "runs")]
+    fit = DistillCLI(DistillModule, CacheDataModule, args=["fit", *common])
+    best = fit.trainer.checkpoint_callback.best_model_path
+
+    console.rule("4/4 test split: trained predictor vs baselines")
+    tested = DistillCLI(DistillModule, CacheDataModule, args=["test", *common, "--ckpt_path", best, "--trainer.logger", "false"])
+    rows = {"predictor (trained)": {k.removeprefix("test/"): float(v) for k, v in tested.trainer.callback_metrics.items()
+                                    if k.startswith("test/")}}
+    rows.update(evaluate_baselines(cache, split="test", layer=LAYER))
+    table = format_table(rows)
+    (args.out / "results.md").write_text(table + "\n")
+    console.print(table, soft_wrap=True)
+    console.print(f"best checkpoint: {best}\ntable written to {args.out / 'results.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
