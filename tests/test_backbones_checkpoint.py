@@ -128,3 +128,15 @@ def test_default_vggt_checkpoint_fails_fast_offline(offline_hub) -> None:
     """``vggt`` defaults to facebook/VGGT-1B; offline the error comes before the 1B network is built."""
     with pytest.raises(CheckpointError, match="facebook/VGGT-1B"):
         build("vggt", targets=["depth"])
+
+
+def test_hub_id_from_local_cache_falls_back_to_model_pt(offline_hub, state) -> None:
+    from huggingface_hub import constants
+
+    repo = Path(constants.HF_HUB_CACHE) / "models--come-distill-tests--tiny"
+    save(state, repo / "snapshots" / "0123abcd" / "model.pt")
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text("0123abcd")
+    teacher = build("vggt-tiny", checkpoint="come-distill-tests/tiny", seed=1)
+    assert teacher.checkpoint.path.name == "model.pt"
+    assert_same_weights(teacher, state)

@@ -62,26 +62,29 @@ def file_sha256(path: str | os.PathLike[str], chunk_size: int = 1 << 20) -> str:
 
 
 def _download(repo_id: str) -> Path:
+    """A checkpoint file of a Hugging Face repository: from the local cache if there, else downloaded."""
     from huggingface_hub import hf_hub_download
     from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError, RepositoryNotFoundError
 
-    offline: Exception | None = None
+    for filename in CHECKPOINT_FILES:
+        try:
+            return Path(hf_hub_download(repo_id, filename, local_files_only=True))
+        except LocalEntryNotFoundError:
+            continue
     for filename in CHECKPOINT_FILES:
         try:
             return Path(hf_hub_download(repo_id, filename))
-        except LocalEntryNotFoundError as error:  # offline, or the Hub is unreachable, and not cached
-            offline = error
+        except LocalEntryNotFoundError as error:  # offline, or the Hub is unreachable
+            raise CheckpointError(
+                f"cannot download checkpoint {repo_id!r}: the Hugging Face Hub is unreachable or offline "
+                f"(HF_HUB_OFFLINE) and the file is not in the local cache. Download the checkpoint "
+                f"({' or '.join(CHECKPOINT_FILES)}) on a machine with internet access, e.g. "
+                f"`huggingface-cli download {repo_id} {CHECKPOINT_FILES[0]}`, and pass its path as checkpoint=PATH"
+            ) from error
         except EntryNotFoundError:  # the repository has no such file: try the next name
             continue
         except RepositoryNotFoundError as error:
             raise CheckpointError(f"Hugging Face repository {repo_id!r} not found (or it needs a login)") from error
-    if offline is not None:
-        raise CheckpointError(
-            f"cannot download checkpoint {repo_id!r}: the Hugging Face Hub is unreachable or offline "
-            f"(HF_HUB_OFFLINE) and the file is not in the local cache. Download the checkpoint "
-            f"({' or '.join(CHECKPOINT_FILES)}) on a machine with internet access, e.g. "
-            f"`huggingface-cli download {repo_id} {CHECKPOINT_FILES[0]}`, and pass its path as checkpoint=PATH"
-        ) from offline
     raise CheckpointError(f"Hugging Face repository {repo_id!r} has none of {', '.join(CHECKPOINT_FILES)}")
 
 

@@ -46,10 +46,11 @@ def uv_embedding(height: int, width: int, channels: int, aspect_ratio: float, li
         -span_v * (height - 1) / height, span_v * (height - 1) / height, height, dtype=like.dtype, device=like.device
     )
     half = channels // 2
-    omega = 1.0 / 100.0 ** (torch.arange(half // 2, dtype=torch.float64, device=like.device) / (half / 2.0))
+    precise = torch.float32 if like.device.type == "mps" else torch.float64  # MPS has no float64
+    omega = 1.0 / 100.0 ** (torch.arange(half // 2, dtype=precise, device=like.device) / (half / 2.0))
 
     def sincos(coords: Tensor) -> Tensor:
-        angles = coords.double()[:, None] * omega
+        angles = coords.to(precise)[:, None] * omega
         return torch.cat((angles.sin(), angles.cos()), dim=1).float()
 
     emb_u = sincos(u)[None, :, :].expand(height, width, -1)

@@ -71,9 +71,9 @@ class Teacher(nn.Module, ABC):
         self.num_layers = num_layers
         self.feature_dim = feature_dim
         self.base_targets = tuple(base_targets)
-        derived = ("min",) if {"depth", "point"} <= set(self.base_targets) else ()
+        derived = ("min",) if {"depth", "point"} <= set(self.base_targets) and "min" not in self.base_targets else ()
         self.targets: tuple[str, ...] = self.base_targets + derived
-        self.default_image_size = tuple(default_image_size)
+        self.default_image_size: tuple[int, int] = (int(default_image_size[0]), int(default_image_size[1]))
         self.config = dict(config)
         self.checkpoint = checkpoint
         self.requires_grad_(False)
