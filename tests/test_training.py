@@ -21,7 +21,7 @@ from synthetic_cache import make_cache
 
 COMMON = [
     "--data.num_workers", "0", "--data.batch_size", "4",
-    "--model.latent_dim", "32", "--model.num_pairs", "4096",
+    "--model.latent_dim", "32", "--model.num_pairs", "4096", "--model.lr", "3e-3",
     "--trainer.accelerator", "cpu", "--trainer.enable_progress_bar", "false",
     "--trainer.enable_model_summary", "false", "--trainer.check_val_every_n_epoch", "null",
 ]
@@ -48,8 +48,8 @@ def random_baseline(cache_dir) -> float:
 @pytest.fixture(scope="module")
 def ranking_run(learnable_cache, tmp_path_factory):
     root = tmp_path_factory.mktemp("run")
-    run = cli("fit", "--data.cache_dir", str(learnable_cache), *COMMON, "--trainer.max_steps", "300",
-              "--trainer.val_check_interval", "100", "--trainer.default_root_dir", str(root))
+    run = cli("fit", "--data.cache_dir", str(learnable_cache), *COMMON, "--trainer.max_steps", "150",
+              "--trainer.val_check_interval", "50", "--trainer.default_root_dir", str(root))
     return run, root
 
 
@@ -83,7 +83,7 @@ def test_tensorboard_has_scalars_and_the_mask_image(ranking_run):
 
 def test_mse_loss_also_trains(learnable_cache, tmp_path):
     run = cli("fit", "--data.cache_dir", str(learnable_cache), *COMMON, "--model.loss", "mse",
-              "--trainer.max_steps", "200", "--trainer.val_check_interval", "200",
+              "--trainer.max_steps", "100", "--trainer.val_check_interval", "100",
               "--trainer.default_root_dir", str(tmp_path), "--trainer.logger", "false")
     assert float(run.trainer.callback_metrics["val/iou@0.5"]) >= 0.75
 
