@@ -8,12 +8,13 @@ Usage::
     out.features[15]          # [B, S, h, w, C] patch tokens after encoder block 15
     out.confidence["depth"]   # [B, S, H, W] per-pixel confidence
 
-Presets: :func:`available` (``vggt``, ``vggt-tiny``). Other models plug in through
+Presets: :func:`available` (``vggt``, ``vggt-tiny``, ``pi3``, ``pi3-tiny``). Other models plug in through
 :class:`GenericTeacher`.
 """
 
 from .checkpoint import CheckpointError, CheckpointInfo, load_checkpoint
 from .generic import GenericTeacher
+from .pi3 import Pi3, Pi3Config, Pi3Teacher
 from .registry import available, build, register_teacher
 from .teacher import Teacher, TeacherOutput
 from .vggt import VGGT, VGGTConfig, VGGTTeacher
@@ -23,6 +24,9 @@ __all__ = [
     "CheckpointError",
     "CheckpointInfo",
     "GenericTeacher",
+    "Pi3",
+    "Pi3Config",
+    "Pi3Teacher",
     "Teacher",
     "TeacherOutput",
     "VGGTConfig",

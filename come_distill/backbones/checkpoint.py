@@ -158,10 +158,14 @@ def check_state_dict(
 
 
 def load_checkpoint(
-    model: nn.Module, source: str | os.PathLike[str], ignore_prefixes: Sequence[str] = ()
+    model: nn.Module, source: str | os.PathLike[str], ignore_prefixes: Sequence[str] = (), *, assign: bool = False
 ) -> CheckpointInfo:
-    """Strictly load ``source`` (file, directory or Hugging Face repo id) into ``model``."""
+    """Strictly load ``source`` (file, directory or Hugging Face repo id) into ``model``.
+
+    ``assign=True`` makes the model take the checkpoint's tensors instead of copying into its
+    own, so a model built on the ``meta`` device (no memory, no initialisation) can be loaded.
+    """
     path = resolve_checkpoint(source)
     state = check_state_dict(model, read_state_dict(path), ignore_prefixes, source=f"checkpoint {path}")
-    model.load_state_dict(state)
+    model.load_state_dict(state, assign=assign)
     return CheckpointInfo(path=path.resolve(), sha256=file_sha256(path))

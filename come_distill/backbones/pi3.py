@@ -1,0 +1,357 @@
+"""Pi3 (Wang et al. 2025): DINOv2 encoder, alternating-attention decoder, confidence decoder and head.
+
+State-dict keys equal those of the released ``yyfz233/Pi3`` checkpoint (``model.safetensors``)
+for the parts built here (``encoder.*``, ``decoder.*``, ``register_token``, ``conf_decoder.*``,
+``conf_head.*``); the point and camera decoders and heads are never built, their checkpoint keys
+(and the ``image_mean``/``image_std`` normalisation buffers) are ignored when loading.
+
+Pi3 has one confidence map, the raw per-pixel logit of its confidence head: the targets
+``depth`` and ``point`` both name it (the reference Co-Me training uses it for either), and
+``min``, their minimum, is that same map.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Collection
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .checkpoint import CheckpointInfo, load_checkpoint, resolve_checkpoint
+from .dinov2 import DINOV2_SIZES, DINOv2
+from .layers import Block, RotaryPositionEmbedding2D, patch_positions
+from .registry import register_teacher
+from .teacher import Teacher
+
+__all__ = [
+    "PI3_CHECKPOINT",
+    "PI3_TARGETS",
+    "PI3_TINY",
+    "UNBUILT_PREFIXES",
+    "ConfidenceHead",
+    "Pi3",
+    "Pi3Config",
+    "Pi3Output",
+    "Pi3Teacher",
+    "TransformerDecoder",
+    "build_pi3_teacher",
+]
+
+#: Hugging Face repo id of the released Pi3 weights (its file is ``model.safetensors``).
+PI3_CHECKPOINT = "yyfz233/Pi3"
+#: Confidence targets; all name the one confidence map of Pi3.
+PI3_TARGETS = ("depth", "point")
+#: Checkpoint keys (prefixes) of released parts this project never builds.
+UNBUILT_PREFIXES = ("point_decoder.", "point_head.", "camera_decoder.", "camera_head.", "image_mean", "image_std")
+
+_IMAGENET_MEAN = (0.485, 0.456, 0.406)
+_IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class Pi3Config:
+    """Architecture of a Pi3; the defaults are the released model.
+
+    Attributes:
+        img_size: Square size the encoder's position embedding is stored for.
+        patch_size: Patch size in pixels.
+        embed_dim: Token dimension of the encoder and of the decoder (the decoder reads the
+            encoder's tokens without a projection).
+        encoder_depth: Encoder (DINOv2) blocks.
+        encoder_heads: Encoder attention heads.
+        encoder_registers: Register tokens of the encoder.
+        encoder_init_values: LayerScale init of the encoder blocks.
+        depth: Decoder blocks, alternating frame (even indices) and global (odd) attention.
+        num_heads: Decoder attention heads.
+        mlp_ratio: MLP ratio of the encoder and decoder blocks.
+        num_register_tokens: Register tokens the decoder prepends to every frame.
+        qk_norm: q/k LayerNorm in the decoder.
+        init_values: LayerScale init of the decoder blocks.
+        rope_freq: Base frequency of the 2D RoPE of the decoder and confidence decoder.
+        conf_dim: Width of the confidence decoder.
+        conf_depth: Blocks of the confidence decoder.
+        conf_heads: Attention heads of the confidence decoder.
+        conf_mlp_ratio: MLP ratio of the confidence decoder.
+        conf_out_dim: Output width of the confidence decoder (the head's input).
+    """
+
+    img_size: int = 518
+    patch_size: int = 14
+    embed_dim: int = DINOV2_SIZES["vitl"][0]
+    encoder_depth: int = DINOV2_SIZES["vitl"][1]
+    encoder_heads: int = DINOV2_SIZES["vitl"][2]
+    encoder_registers: int = 4
+    encoder_init_values: float = 1.0
+    depth: int = 36
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    num_register_tokens: int = 5
+    qk_norm: bool = True
+    init_values: float = 0.01
+    rope_freq: float = 100.0
+    conf_dim: int = 1024
+    conf_depth: int = 5
+    conf_heads: int = 16
+    conf_mlp_ratio: float = 4.0
+    conf_out_dim: int = 1024
+
+    def __post_init__(self) -> None:
+        if self.depth < 2:
+            raise ValueError(
+                f"the decoder needs at least 2 blocks (its last two feed the heads), got depth={self.depth}"
+            )
+        if self.rope_freq <= 0:
+            raise ValueError(f"rope_freq must be positive (Pi3 always uses 2D RoPE), got {self.rope_freq}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able form."""
+        return asdict(self)
+
+
+#: The ``pi3-tiny`` preset (1.4 M parameters): same code as Pi3, for tests and quick experiments.
+PI3_TINY: dict[str, Any] = {
+    "img_size": 224,
+    "embed_dim": 96,
+    "encoder_depth": 6,
+    "encoder_heads": 3,
+    "depth": 4,
+    "num_heads": 3,
+    "conf_dim": 96,
+    "conf_depth": 1,
+    "conf_heads": 3,
+    "conf_out_dim": 96,
+}
+
+
+class TransformerDecoder(nn.Module):
+    """``linear_out(blocks(projects(x)))``: projection, pre-norm RoPE blocks without layer scale, projection."""
+
+    def __init__(
+        self,
+        in_dim: int,
+        dim: int,
+        out_dim: int,
+        depth: int,
+        num_heads: int,
+        mlp_ratio: float,
+        rope: RotaryPositionEmbedding2D,
+    ) -> None:
+        super().__init__()
+        self.projects = nn.Linear(in_dim, dim)
+        self.blocks = nn.ModuleList(Block(dim, num_heads, mlp_ratio, norm_eps=1e-6, rope=rope) for _ in range(depth))
+        self.linear_out = nn.Linear(dim, out_dim)
+
+    def forward(self, x: Tensor, pos: Tensor) -> Tensor:
+        x = self.projects(x)
+        for block in self.blocks:
+            x = block(x, pos=pos)
+        return self.linear_out(x)
+
+
+class ConfidenceHead(nn.Module):
+    """One linear map per patch token to its ``patch_size**2`` pixel values, unfolded to the image."""
+
+    def __init__(self, dim: int, patch_size: int) -> None:
+        super().__init__()
+        self.patch_size = patch_size
+        self.proj = nn.Linear(dim, patch_size**2)
+
+    def forward(self, tokens: Tensor, grid: tuple[int, int]) -> Tensor:
+        """Patch tokens ``[N, h*w, C]`` -> per-pixel values ``[N, h*p, w*p]``."""
+        values = self.proj(tokens).transpose(1, 2).reshape(tokens.shape[0], -1, *grid)
+        return F.pixel_shuffle(values, self.patch_size)[:, 0]
+
+
+@dataclass
+class Pi3Output:
+    """Output of :class:`Pi3`.
+
+    Attributes:
+        features: ``{layer: [B, S, h, w, C]}`` raw encoder patch tokens after block ``layer`` (1-based).
+        conf: ``[B, S, H, W]`` raw confidence logits (``None`` when not asked for).
+    """
+
+    features: dict[int, Tensor] = field(default_factory=dict)
+    conf: Tensor | None = None
+
+
+class Pi3(nn.Module):
+    """The confidence path of Pi3: encoder, decoder, confidence decoder and head.
+
+    Images are normalised with the ImageNet mean and std. The encoder's final normed patch
+    tokens, behind ``register_token`` (the same for every frame), go through the decoder with
+    2D RoPE (patch positions ``(y + 1, x + 1)``, position 0 for the registers); the outputs of
+    its last two blocks, concatenated, feed the confidence decoder (per frame, same positions).
+    """
+
+    def __init__(self, config: Pi3Config | None = None) -> None:
+        super().__init__()
+        self.config = config = config or Pi3Config()
+        self.encoder = DINOv2(
+            img_size=config.img_size,
+            patch_size=config.patch_size,
+            embed_dim=config.embed_dim,
+            depth=config.encoder_depth,
+            num_heads=config.encoder_heads,
+            mlp_ratio=config.mlp_ratio,
+            num_register_tokens=config.encoder_registers,
+            init_values=config.encoder_init_values,
+            mask_token=False,
+        )
+        self.rope = RotaryPositionEmbedding2D(config.rope_freq)
+        self.decoder = nn.ModuleList(
+            Block(
+                config.embed_dim,
+                config.num_heads,
+                config.mlp_ratio,
+                init_values=config.init_values,
+                qk_norm=config.qk_norm,
+                norm_eps=1e-6,
+                rope=self.rope,
+            )
+            for _ in range(config.depth)
+        )
+        self.register_token = nn.Parameter(torch.randn(1, 1, config.num_register_tokens, config.embed_dim) * 1e-6)
+        self.conf_decoder = TransformerDecoder(
+            2 * config.embed_dim,
+            config.conf_dim,
+            config.conf_out_dim,
+            config.conf_depth,
+            config.conf_heads,
+            config.conf_mlp_ratio,
+            self.rope,
+        )
+        self.conf_head = ConfidenceHead(config.conf_out_dim, config.patch_size)
+
+    def decode(self, patches: Tensor, frames: int, grid: tuple[int, int]) -> tuple[Tensor, Tensor]:
+        """Decode normed patch tokens ``[B*S, h*w, C]``: last two outputs joined ``[B*S, R + h*w, 2C]``, positions."""
+        batch = patches.shape[0] // frames
+        registers = self.register_token.expand(batch * frames, -1, -1, -1).flatten(1, 2)
+        tokens = torch.cat((registers, patches), dim=1)
+        num_tokens, dim = tokens.shape[1:]
+        pos = patch_positions(*grid, device=patches.device) + 1
+        pos = torch.cat((pos.new_zeros(self.config.num_register_tokens, 2), pos))[None]
+        global_pos = pos.repeat(1, frames, 1)
+        outputs = []
+        for index, block in enumerate(self.decoder):
+            if index % 2 == 0:
+                tokens = block(tokens.reshape(batch * frames, num_tokens, dim), pos=pos)
+            else:
+                tokens = block(tokens.reshape(batch, frames * num_tokens, dim), pos=global_pos)
+            if index >= len(self.decoder) - 2:
+                outputs.append(tokens.reshape(batch * frames, num_tokens, dim))
+        return torch.cat(outputs, dim=-1), pos
+
+    def forward(self, images: Tensor, layers: Collection[int] = (), confidence: bool = True) -> Pi3Output:
+        """Features of ``layers`` and (if ``confidence``) the confidence logits of ``[B, S, 3, H, W]`` in [0, 1].
+
+        Without ``confidence`` only the encoder runs, up to the last layer. The confidence head
+        runs in float32 with autocast disabled, as in the reference.
+        """
+        batch, frames, _, height, width = images.shape
+        grid = (height // self.config.patch_size, width // self.config.patch_size)
+        mean, std = images.new_tensor(_IMAGENET_MEAN), images.new_tensor(_IMAGENET_STD)
+        x = ((images - mean.view(3, 1, 1)) / std.view(3, 1, 1)).reshape(batch * frames, 3, height, width)
+        patches, encoded = self.encoder(x, layers, final=confidence)
+        output = Pi3Output(features={layer: t.reshape(batch, frames, *grid, -1) for layer, t in encoded.items()})
+        if patches is None:
+            return output
+        hidden, pos = self.decode(patches, frames, grid)
+        hidden = self.conf_decoder(hidden, pos)
+        with torch.autocast(images.device.type, enabled=False):
+            conf = self.conf_head(hidden[:, self.config.num_register_tokens :].float(), grid)
+        output.conf = conf.reshape(batch, frames, height, width)
+        return output
+
+
+class Pi3Teacher(Teacher):
+    """A frozen :class:`Pi3` as a teacher: targets ``depth``, ``point`` and ``min``, all the raw confidence logit.
+
+    On CUDA the encoder and decoders run under bfloat16 autocast, the confidence head in float32.
+    """
+
+    def __init__(self, model: Pi3, *, name: str = "pi3", checkpoint: CheckpointInfo | None = None) -> None:
+        config = model.config
+        super().__init__(
+            model,
+            name=name,
+            patch_size=config.patch_size,
+            num_layers=config.encoder_depth,
+            feature_dim=config.embed_dim,
+            base_targets=PI3_TARGETS,
+            default_image_size=(config.img_size, config.img_size),
+            config=config.to_dict(),
+            checkpoint=checkpoint,
+        )
+
+    def compute(
+        self, images: Tensor, layers: tuple[int, ...], targets: tuple[str, ...]
+    ) -> tuple[dict[int, Tensor], dict[str, Tensor]]:
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=images.is_cuda):
+            output = self.model(images, layers, confidence=bool(targets))
+        return output.features, {target: output.conf for target in targets}
+
+
+def _check_targets(targets: Collection[str] | None) -> None:
+    """Refuse targets Pi3 does not have (before any network is built)."""
+    valid = (*PI3_TARGETS, "min")
+    unknown = [target for target in targets or () if target not in valid]
+    if unknown:
+        raise ValueError(f"unknown targets {unknown} for Pi3; valid targets: {', '.join(valid)}")
+
+
+def build_pi3_teacher(
+    name: str,
+    config: Pi3Config,
+    checkpoint: str | os.PathLike[str] | None,
+    targets: Collection[str] | None = None,
+    seed: int = 0,
+) -> Pi3Teacher:
+    """Build a Pi3 teacher: load ``checkpoint`` if given, else initialise with ``seed``.
+
+    Every target needs the same network; ``targets`` are only validated. The checkpoint is
+    located (and downloaded) before the network is built, so a missing file fails fast; with a
+    checkpoint the network is built on the meta device and takes the checkpoint's tensors (as
+    float32) without a random initialisation first.
+    """
+    _check_targets(targets)
+    if checkpoint is None:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            return Pi3Teacher(Pi3(config), name=name)
+    path = resolve_checkpoint(checkpoint)
+    with torch.device("meta"):
+        model = Pi3(config)
+    info = load_checkpoint(model, path, UNBUILT_PREFIXES, assign=True)
+    return Pi3Teacher(model.float(), name=name, checkpoint=info)
+
+
+@register_teacher("pi3")
+def pi3(
+    checkpoint: str | os.PathLike[str] | None = None,
+    *,
+    targets: Collection[str] | None = None,
+    pretrained: bool = True,
+    seed: int = 0,
+    **overrides: Any,
+) -> Pi3Teacher:
+    """Pi3. ``checkpoint=None`` loads :data:`PI3_CHECKPOINT` (``pretrained=False``: seeded random weights)."""
+    if checkpoint is None and pretrained:
+        checkpoint = PI3_CHECKPOINT
+    return build_pi3_teacher("pi3", Pi3Config(**overrides), checkpoint, targets, seed)
+
+
+@register_teacher("pi3-tiny")
+def pi3_tiny(
+    checkpoint: str | os.PathLike[str] | None = None,
+    *,
+    targets: Collection[str] | None = None,
+    seed: int = 0,
+    **overrides: Any,
+) -> Pi3Teacher:
+    """Tiny Pi3 (:data:`PI3_TINY`) for tests; seeded random weights unless ``checkpoint``."""
+    return build_pi3_teacher("pi3-tiny", Pi3Config(**{**PI3_TINY, **overrides}), checkpoint, targets, seed)
