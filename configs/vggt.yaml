@@ -10,7 +10,7 @@ trainer:
   precision: bf16-mixed
   max_steps: 2000
   accumulate_grad_batches: 4
-  val_check_interval: 250
+  val_check_interval: 200   # a multiple of accumulate_grad_batches, so checkpoints fall on optimiser steps
   check_val_every_n_epoch: null
   log_every_n_steps: 10
   default_root_dir: runs/vggt-l15

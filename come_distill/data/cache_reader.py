@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import random
 import warnings
@@ -179,6 +180,8 @@ class SegmentStream(IterableDataset):
     every consumer reads all shards and keeps every n-th sample. Each shard is verified against the
     manifest the first time a process opens it; a corrupt one is an error, or skipped with a warning
     when `skip_corrupt`. `repeat` makes the stream endless (training with `max_steps`).
+    `skip_batches` fast-forwards past the batches of `batch_size` that a resumed run already used,
+    taking the DataLoader's round-robin over workers into account, so a resumed run sees the same data.
     """
 
     def __init__(
@@ -194,8 +197,11 @@ class SegmentStream(IterableDataset):
         with_thumbs: bool = False,
         verify: bool = True,
         skip_corrupt: bool = False,
+        skip_batches: int = 0,
+        batch_size: int = 1,
     ) -> None:
         self.cache, self.split = cache, split
+        self.skip_batches, self.batch_size = skip_batches, batch_size
         self.shards = cache.check_split(split)
         self.layer, self.target = cache.check_layer(layer), cache.check_target(target)
         self.shuffle, self.repeat, self.shuffle_buffer, self.seed = shuffle, repeat, shuffle_buffer, seed
@@ -262,18 +268,26 @@ class SegmentStream(IterableDataset):
             item["thumb"] = torch.from_numpy(sample["thumb"])
         return item
 
-    def __iter__(self) -> Iterator[dict[str, Any]]:
+    def _samples_to_skip(self) -> int:
+        info = get_worker_info()
+        worker, workers = (info.id, info.num_workers) if info else (0, 1)
+        return len(range(worker, self.skip_batches, workers)) * self.batch_size
+
+    def _raw_stream(self) -> Iterator[dict[str, Any]]:
         epoch = self.epoch
         while True:
             stream = self._samples(epoch)
             if self.shuffle:
                 rng = random.Random(self.seed * 7919 + epoch * 31 + self._consumer()[0])
                 stream = _buffered_shuffle(stream, self.shuffle_buffer, rng)
-            for sample in stream:
-                yield self._to_tensors(sample)
+            yield from stream
             if not self.repeat:
                 return
             epoch += 1
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        for sample in itertools.islice(self._raw_stream(), self._samples_to_skip(), None):
+            yield self._to_tensors(sample)
 
 
 def _buffered_shuffle(stream: Iterator[Any], size: int, rng: random.Random) -> Iterator[Any]:

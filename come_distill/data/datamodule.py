@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -12,7 +13,7 @@ from torch.utils.data import DataLoader
 
 from .cache_reader import Cache, SegmentStream
 
-__all__ = ["CacheDataModule", "SegmentAugment", "collate"]
+__all__ = ["CacheDataModule", "SegmentAugment", "batch_seed", "collate"]
 
 
 def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
@@ -24,30 +25,37 @@ def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
     return batch
 
 
+def batch_seed(keys: list[str], salt: int) -> int:
+    """A seed fixed by the batch's segment keys and `salt`: the same batch gets the same draws on resume."""
+    return zlib.crc32("\n".join(keys).encode(), salt & 0xFFFFFFFF)
+
+
 @dataclass
 class SegmentAugment:
-    """The reference training augmentation, applied to a whole batch.
+    """The reference training augmentation, applied to a whole batch (on its device).
 
     `crop`: keep a random contiguous window of `min_frames`..S frames (one length for the batch, so it
-    stacks); `permute`: shuffle the frame order of each segment independently.
+    stacks); `permute`: shuffle the frame order of each segment independently. Draws come from a
+    generator seeded by the batch's keys, so they do not depend on workers, devices or restarts.
     """
 
     crop: bool = True
     permute: bool = True
     min_frames: int = 2
+    seed: int = 0
 
-    def __call__(self, items: list[dict[str, Any]]) -> dict[str, Any]:
-        batch = collate(items)
+    def __call__(self, batch: dict[str, Any]) -> dict[str, Any]:
+        gen = torch.Generator().manual_seed(batch_seed(batch["key"], self.seed))
         b, s = batch["target"].shape[:2]
         if self.crop and s > self.min_frames:
-            length = int(torch.randint(self.min_frames, s + 1, ()))
-            start = int(torch.randint(0, s - length + 1, ()))
+            length = int(torch.randint(self.min_frames, s + 1, (), generator=gen))
+            start = int(torch.randint(0, s - length + 1, (), generator=gen))
             batch["features"] = batch["features"][:, start : start + length]
             batch["target"] = batch["target"][:, start : start + length]
             s = length
         if self.permute and s > 1:
-            order = torch.argsort(torch.rand(b, s), dim=1)
-            rows = torch.arange(b)[:, None]
+            order = torch.argsort(torch.rand(b, s, generator=gen), dim=1).to(batch["target"].device)
+            rows = torch.arange(b, device=order.device)[:, None]
             batch["features"] = batch["features"][rows, order]
             batch["target"] = batch["target"][rows, order]
         return batch
@@ -96,7 +104,7 @@ class CacheDataModule(L.LightningDataModule):
         self.cache = Cache(Path(cache_dir))
         self.layer = self.cache.check_layer(layer)
         self.target = self.cache.check_target(target)
-        self.augment = SegmentAugment(crop_segment, permute_segment, min_frames)
+        self.augment = SegmentAugment(crop_segment, permute_segment, min_frames, seed)
 
     # Values the CLI links into the model (what it was trained on travels with its checkpoint).
     @property
@@ -115,12 +123,18 @@ class CacheDataModule(L.LightningDataModule):
     def backbone(self) -> str:
         return str(self.cache.backbone.get("name", "unknown"))
 
+    def _consumed_batches(self) -> int:
+        """Training batches a resumed run has already used (checkpoints fall on optimiser steps)."""
+        trainer = self.trainer
+        return trainer.global_step * trainer.accumulate_grad_batches if trainer is not None else 0
+
     def _stream(self, split: str, train: bool) -> SegmentStream:
         hp = self.hparams
         return SegmentStream(
             self.cache, split, self.layer, self.target, shuffle=train, repeat=train,
             shuffle_buffer=hp.shuffle_buffer, seed=hp.seed, with_thumbs=not train,
             verify=hp.verify, skip_corrupt=hp.skip_corrupt,
+            skip_batches=self._consumed_batches() if train else 0, batch_size=hp.batch_size,
         )
 
     def _loader(self, split: str, train: bool) -> DataLoader:
@@ -128,9 +142,15 @@ class CacheDataModule(L.LightningDataModule):
         workers = hp.num_workers
         return DataLoader(
             self._stream(split, train), batch_size=hp.batch_size, num_workers=workers,
-            collate_fn=self.augment if train else collate, persistent_workers=train and workers > 0,
+            collate_fn=collate, persistent_workers=train and workers > 0,
             pin_memory=torch.cuda.is_available(),
         )
+
+    def on_after_batch_transfer(self, batch: dict[str, Any], dataloader_idx: int) -> dict[str, Any]:
+        """Augment training batches on their device."""
+        if self.trainer is not None and self.trainer.training:
+            return self.augment(batch)
+        return batch
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", train=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import math
 from typing import Any
 
@@ -9,7 +10,8 @@ import lightning as L
 import torch
 from torch import Tensor
 
-from ..losses import get_loss
+from ..data.datamodule import batch_seed
+from ..losses import LOSSES, get_loss
 from ..masks import MERGE_RATIOS, merge_mask
 from ..metrics import MergeMaskIoU, SegmentSpearman
 from ..predictor import ConfidencePredictor
@@ -67,6 +69,7 @@ class DistillModule(L.LightningModule):
             self._load_initial(init_from)
         loss_options = {"num_pairs": num_pairs} if loss == "ranking" else {}
         self.loss_fn = get_loss(loss, **loss_options)
+        self._loss_draws = "generator" in inspect.signature(LOSSES[loss]).parameters
         self.merge_ratios = tuple(float(p) for p in merge_ratios)
         self.group = tuple(group)
         self.metrics = torch.nn.ModuleDict(
@@ -98,8 +101,13 @@ class DistillModule(L.LightningModule):
         return self.predictor(features)
 
     def _scores_and_loss(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
+        """Scores and loss; a sampling loss draws from a generator seeded by the batch (resume-exact)."""
         scores = self(batch["features"])
-        return scores, self.loss_fn(scores.float(), batch["target"].float())
+        options = {}
+        if self._loss_draws:
+            seed = batch_seed(batch["key"], self.global_step)
+            options["generator"] = torch.Generator(scores.device).manual_seed(seed)
+        return scores, self.loss_fn(scores.float(), batch["target"].float(), **options)
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
         _, loss = self._scores_and_loss(batch)
