@@ -298,7 +298,7 @@ class CacheWriter:
         return names
 
     def _remove_leftovers(self) -> None:
-        """Delete this rank's temporary shards and finished-but-unlisted shards of an interrupted run."""
+        """Delete this rank's temporary shards and manifests, and finished-but-unlisted shards of an interrupted run."""
         listed = self._listed_shards()
         rank = "" if self.world_size == 1 else f"r{self.rank:03d}-"
         ext = re.escape(FORMATS[self.fmt])
@@ -306,6 +306,8 @@ class CacheWriter:
         for path in self.root.iterdir():
             if mine.match(path.name) and (path.name.endswith(".tmp") or path.name not in listed):
                 path.unlink()
+            elif path.name.startswith(f".{self._own_name}.") and path.name.endswith(".tmp"):
+                path.unlink()  # a manifest write cut short; the manifest itself was never touched
 
     def _new_shard(self, split: str) -> tuple[Any, int, int, list[str]]:
         shards = self._state["splits"].get(split, {"shards": []})["shards"]
