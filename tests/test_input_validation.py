@@ -38,11 +38,12 @@ def test_wrong_type_is_lightningclis_error(cache, capsys):
     assert "latent_dim" in err and "wide" in err
 
 
-def test_bad_values_are_explained(cache):
+def test_bad_values_are_explained(cache, tmp_path):
+    where = ["--trainer.default_root_dir", str(tmp_path)]
     with pytest.raises(ValueError, match="batch_size must be at least 1"):
-        run("fit", "--data.cache_dir", str(cache), "--data.batch_size", "0", *QUIET)
+        run("fit", "--data.cache_dir", str(cache), "--data.batch_size", "0", *where, *QUIET)
     with pytest.raises(KeyError, match="unknown loss 'hinge'.*ranking"):
-        run("fit", "--data.cache_dir", str(cache), "--model.loss", "hinge", *QUIET)
+        run("fit", "--data.cache_dir", str(cache), "--model.loss", "hinge", *where, *QUIET)
 
 
 def test_segment_length_one_trains_with_augmentation_as_a_no_op(tmp_path):
@@ -50,6 +51,6 @@ def test_segment_length_one_trains_with_augmentation_as_a_no_op(tmp_path):
     cache = make_cache(tmp_path / "s1", counts={"train": 6, "val": 2}, segment_length=1)
     fitted = run("fit", "--data.cache_dir", str(cache), "--trainer.max_steps", "3", "--model.latent_dim", "16",
                  "--data.batch_size", "2", "--trainer.val_check_interval", "3",
-                 "--trainer.check_val_every_n_epoch", "null", *QUIET)
+                 "--trainer.check_val_every_n_epoch", "null", "--trainer.default_root_dir", str(tmp_path), *QUIET)
     assert fitted.trainer.global_step == 3
     assert 0.0 <= float(fitted.trainer.callback_metrics["val/iou@0.5"]) <= 1.0
