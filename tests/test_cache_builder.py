@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from come_distill.backbones import build
+from come_distill.backbones import GenericTeacher, build
 from come_distill.cache.builder import BuildConfig, build_cache, plan_segments, pool_per_patch
 from come_distill.cache.cli import main as come_cache
 from come_distill.data.cache_format import read_manifest
@@ -184,3 +184,22 @@ def test_command_line_builds_verifies_and_reports(dataset, tmp_path, capsys):
     assert shard.name in capsys.readouterr().err
     assert come_cache([*args[:-2], "--device", "cpu", "--layer", "40"]) == 2
     assert "outside" in capsys.readouterr().err
+
+
+def test_a_generic_teacher_gives_the_same_cache_as_the_native_path(dataset, reference_build, tmp_path):
+    full, _ = reference_build
+    native = build("vggt-tiny", targets=["depth", "point"])
+    generic = GenericTeacher(
+        native.model, "aggregator.patch_embed.blocks", patch_size=14, num_prefix_tokens=5,
+        run=lambda model, x: model(x).predictions,
+        confidence={"depth": "depth_conf", "point": "world_points_conf"}, name="vggt-tiny-generic",
+        default_image_size=SIZE,
+    )
+    out = tmp_path / "generic"
+    build_cache(config(dataset, out), teacher=generic)
+    a, b = all_samples(full), all_samples(out)
+    assert sorted(a) == sorted(b)
+    for key in a:
+        for field in ("l2", "l4", "depth_conf", "point_conf"):
+            np.testing.assert_array_equal(a[key][field], b[key][field])
+    assert read_manifest(out)["backbone"]["name"] == "vggt-tiny-generic"

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 from .. import __version__
-from ..backbones import build
+from ..backbones import Teacher, build
 from ..data.cache_format import SPLITS
 from ..data.cache_writer import CacheWriter
 from ..data.images import SegmentFrames, collate_segments
@@ -148,17 +148,23 @@ class _Background:
             raise self._error
 
 
-def build_cache(cfg: BuildConfig, progress: Callable[[int, int, str], None] | None = None) -> BuildSummary:
+def build_cache(
+    cfg: BuildConfig, progress: Callable[[int, int, str], None] | None = None, teacher: Teacher | None = None
+) -> BuildSummary:
     """Build (or resume) the cache described by `cfg`; returns what was done.
 
-    The teacher is built and the layers checked before anything is written, so a wrong checkpoint or
-    layer leaves no cache behind. `progress(done, total, key)` is called after every segment.
+    `teacher` plugs in a ready model (e.g. a `GenericTeacher` around Pi3, MapAnything or Depth Anything 3
+    from their own packages); by default the `cfg.model` preset is built. The teacher is built and the
+    layers checked before anything is written, so a wrong checkpoint or layer leaves no cache behind.
+    `progress(done, total, key)` is called after every segment.
     """
     if cfg.world_size < 1 or not 0 <= cfg.rank < cfg.world_size:
         raise ValueError(f"rank {cfg.rank} is not in 0..{cfg.world_size - 1} (world size {cfg.world_size})")
     device = resolve_device(cfg.device)
-    teacher = build(cfg.model, checkpoint=cfg.checkpoint, targets=list(cfg.targets), **cfg.overrides)
+    if teacher is None:
+        teacher = build(cfg.model, checkpoint=cfg.checkpoint, targets=list(cfg.targets), **cfg.overrides)
     teacher.check_layers(list(cfg.layers))
+    teacher.check_targets(list(cfg.targets))
     teacher = teacher.to(device)
     image_size = tuple(cfg.image_size or teacher.default_image_size)
     patch = teacher.patch_size
