@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import glob
+import json
 import shutil
 
 import h5py
@@ -12,6 +14,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from come_distill.baselines import random_scores
 from come_distill.data.cache_reader import Cache, SegmentStream
+from come_distill.export import load_predictor
+from come_distill.export import main as come_export
 from come_distill.metrics import MergeMaskIoU
 from come_distill.training.cli import DistillCLI
 from come_distill.training.module import DistillModule
@@ -122,3 +126,23 @@ def test_missing_layer_is_a_clear_error(learnable_cache, tmp_path):
     with pytest.raises(ValueError, match=r"no layer 15; it holds layers \[4\]"):
         cli("fit", "--data.cache_dir", str(learnable_cache), "--data.layer", "15", *COMMON,
             "--trainer.default_root_dir", str(tmp_path))
+
+
+def test_export_of_a_trained_checkpoint_round_trips(ranking_run, tmp_path):
+    run, _ = ranking_run
+    best = run.trainer.checkpoint_callback.best_model_path
+    features = torch.randn(1, 4, 9, 12, 16)
+    trained = DistillModule.load_from_checkpoint(best).predictor.eval()
+    rounded = copy.deepcopy(trained)  # the Co-Me format stores bfloat16 weights
+    with torch.no_grad():
+        for p in rounded.parameters():
+            p.copy_(p.to(torch.bfloat16).float())
+        expected = {"safetensors": trained(features), "come": rounded(features)}
+    for fmt, produced in (("come", "checkpoint.pth"), ("safetensors", "predictor.safetensors")):
+        assert come_export([best, "--format", fmt, "--out", str(tmp_path / fmt)]) == 0
+        predictor, info = load_predictor(tmp_path / fmt / produced)
+        assert info["layer"] == 4 and info["loss"] == "ranking"
+        with torch.no_grad():
+            torch.testing.assert_close(predictor.eval()(features), expected[fmt], rtol=1e-5, atol=1e-6)
+    config = json.loads((tmp_path / "come" / "config.json").read_text())
+    assert config["inject_block_idx"] == 3 and config["predictor_dims"] == [16, 32, 1]
