@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from come_distill.data.cache_format import CacheError, CorruptShardError, read_manifest
+from come_distill.data.cache_format import CacheError, CorruptShardError, quantize_int8, read_manifest
 from come_distill.data.cache_reader import Cache, SegmentStream, read_shard
 from come_distill.data.cache_writer import CacheSettingsError, CacheWriteError, CacheWriter, merge_rank_manifests
 from synthetic_cache import header, make_cache, segment
@@ -54,6 +54,32 @@ def test_round_trip_keeps_every_field(tmp_path, fmt):
     m = read_manifest(tmp_path)
     assert m["schema"] == "come-cache/1" and m["complete"] is True
     assert all(s["sha256"] and s["bytes"] > 0 for s in m["splits"]["train"]["shards"])
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_int8_features_round_trip_within_half_a_step(tmp_path, fmt):
+    samples = _samples(3)
+    samples[0][1][4][0, 0, 0] = 0  # an all-zero token: scale 0, no division by zero
+    samples[0][1][4][0, 0, 1, 0] = 300  # an outlier only coarsens its own token
+    with CacheWriter(tmp_path, {**header(fmt), "feature_dtype": "int8"}) as w:
+        _write(w, samples)
+        w.close(complete=True)
+    shard = Cache(tmp_path).shards("train")[0]
+    stored = next(read_shard(shard.path, fmt, ("l4", "l4_scale")))
+    assert stored["l4"].dtype == np.int8 and stored["l4_scale"].dtype == np.float16
+    assert stored["l4_scale"].shape == (4, *header()["grid"], 1)
+    got = _read_all(tmp_path)
+    for key, f, _, _ in samples:
+        x = f[4].astype(np.float32)
+        deq = got[key]["features"]
+        assert deq.dtype == torch.float16 and deq.shape == x.shape
+        absmax = np.abs(x).max(axis=-1, keepdims=True)
+        bound = absmax / 254 + absmax * 2.0**-10  # half a step, plus float16 rounding of scale and value
+        assert (np.abs(deq.float().numpy() - x) <= bound).all()
+    assert not got[samples[0][0]]["features"][0, 0, 0].any()
+    assert (np.abs(got[samples[0][0]]["features"][0, 0, 2].float().numpy() - samples[0][1][4][0, 0, 2]) < 0.03).all()
+    q, scale = quantize_int8(samples[1][1][4])
+    assert q.nbytes + scale.nbytes == samples[1][1][4].nbytes * (16 + 2) // (2 * 16)  # C + 2 bytes a token, not 2C
 
 
 @pytest.mark.parametrize("fmt", FORMATS)

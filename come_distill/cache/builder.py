@@ -222,7 +222,7 @@ def build_cache(
                 continue
             images = batch["images"].to(device, non_blocking=True)
             out = teacher(images, layers=list(cfg.layers), targets=list(cfg.targets))
-            dtype = getattr(torch, cfg.feature_dtype)
+            dtype = torch.float32 if cfg.feature_dtype == "float32" else torch.float16  # the writer makes int8
             features = {layer: f.to(dtype).cpu().numpy() for layer, f in out.features.items()}
             pooled = {t: pool_per_patch(c, patch).cpu().numpy() for t, c in out.confidence.items()}
             thumbs = batch["thumbs"].numpy()

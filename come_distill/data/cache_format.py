@@ -9,12 +9,14 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 SCHEMA = "come-cache/1"
 MANIFEST = "manifest.json"
 FORMATS = {"wds": ".tar", "h5": ".h5"}
 SPLITS = ("train", "val", "test")
 TARGETS = ("depth", "point", "min")
-FEATURE_DTYPES = ("float16", "float32")
+FEATURE_DTYPES = ("float16", "float32", "int8")
 
 # Manifest fields that describe what the cache holds; a resumed build must match them all.
 SETTINGS_KEYS = (
@@ -44,6 +46,25 @@ class CorruptShardError(CacheError):
 def feature_field(layer: int) -> str:
     """Sample field holding the patch features of encoder layer `layer` (1-based)."""
     return f"l{layer}"
+
+
+def scale_field(layer: int) -> str:
+    """Sample field holding the float16 per-token scales of an int8 feature field `l{layer}`."""
+    return f"l{layer}_scale"
+
+
+def quantize_int8(features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric per-token quantisation of [..., C] features: int8 `round(x / s)` and float16 `s = absmax / 127` [..., 1].
+
+    The error of a value is at most half its token's scale, plus the float16 rounding of the scale
+    (relative 2**-11, on the token's largest values). An all-zero token gets scale 0 and zeros.
+    """
+    absmax = np.abs(features).max(axis=-1, keepdims=True).astype(np.float32)
+    scale = (absmax / 127).astype(np.float16)
+    inverse = np.divide(1, scale, out=np.zeros(scale.shape, np.float32), where=scale > 0, dtype=np.float32)
+    scaled = np.multiply(features, inverse, dtype=np.float32)
+    np.clip(np.rint(scaled, out=scaled), -127, 127, out=scaled)
+    return scaled.astype(np.int8), scale
 
 
 def confidence_field(target: str) -> str:

@@ -23,6 +23,7 @@ from .cache_format import (
     confidence_field,
     feature_field,
     read_manifest,
+    scale_field,
     sha256_file,
 )
 
@@ -54,6 +55,7 @@ class Cache:
         self.image_size: tuple[int, int] = tuple(m["image_size"])
         self.segment_length: int = int(m["segment_length"])
         self.format: str = m["format"]
+        self.feature_dtype: str = m["feature_dtype"]
         self.backbone: dict[str, Any] = m["backbone"]
         if not m.get("complete", False):
             warnings.warn(
@@ -205,9 +207,9 @@ class SegmentStream(IterableDataset):
         self.shards = cache.check_split(split)
         self.layer, self.target = cache.check_layer(layer), cache.check_target(target)
         self.shuffle, self.repeat, self.shuffle_buffer, self.seed = shuffle, repeat, shuffle_buffer, seed
-        self.fields = (feature_field(self.layer), confidence_field(self.target), "meta") + (
-            ("thumb",) if with_thumbs else ()
-        )
+        scales = (scale_field(self.layer),) if cache.feature_dtype == "int8" else ()
+        thumbs = ("thumb",) if with_thumbs else ()
+        self.fields = (feature_field(self.layer), *scales, confidence_field(self.target), "meta", *thumbs)
         self.verify, self.skip_corrupt = verify, skip_corrupt
         self.epoch = 0
         self._verified: set[Path] = set()
@@ -259,11 +261,10 @@ class SegmentStream(IterableDataset):
                 f"segment {sample['__key__']} of cache {self.cache.root} has non-finite {self.target} "
                 "confidence; rebuild the cache (come-cache skips such segments)"
             )
-        item = {
-            "key": sample["__key__"],
-            "features": torch.from_numpy(sample[feature_field(self.layer)]),
-            "target": torch.from_numpy(target),
-        }
+        features = torch.from_numpy(sample[feature_field(self.layer)])
+        if self.cache.feature_dtype == "int8":  # per-token scales (cache_format.quantize_int8)
+            features = features.to(torch.float16).mul_(torch.from_numpy(sample[scale_field(self.layer)]))
+        item = {"key": sample["__key__"], "features": features, "target": torch.from_numpy(target)}
         if "thumb" in sample:
             item["thumb"] = torch.from_numpy(sample["thumb"])
         return item

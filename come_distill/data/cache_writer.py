@@ -25,7 +25,9 @@ from .cache_format import (
     CacheError,
     confidence_field,
     feature_field,
+    quantize_int8,
     read_manifest,
+    scale_field,
     settings_diff,
     settings_of,
     sha256_file,
@@ -237,10 +239,13 @@ class CacheWriter:
             raise CacheError(f"segment {key} lacks {', '.join(missing)} that the cache declares")
         fields: dict[str, Any] = {}
         for layer in h["layers"]:
-            arr = np.ascontiguousarray(features[layer], dtype=h["feature_dtype"])
+            arr = np.asarray(features[layer])
             if arr.shape != (s, gh, gw, c):
                 raise CacheError(f"segment {key}: layer {layer} has shape {arr.shape}, expected {(s, gh, gw, c)}")
-            fields[feature_field(layer)] = arr
+            if h["feature_dtype"] == "int8":
+                fields[feature_field(layer)], fields[scale_field(layer)] = quantize_int8(arr)
+            else:
+                fields[feature_field(layer)] = np.ascontiguousarray(arr, dtype=h["feature_dtype"])
         for target in h["targets"]:
             arr = np.ascontiguousarray(confidence[target], dtype=np.float32)
             if arr.shape != (s, gh, gw):
