@@ -1,4 +1,4 @@
-"""`come-quickstart`: generated TartanAir-layout scenes -> come-cache (vggt-tiny) -> come-train -> IoU table."""
+"""`come-quickstart`: generated TartanAir-layout scenes -> come-cache (vggt-tiny-synthetic) -> come-train -> IoUs."""
 
 from __future__ import annotations
 
@@ -36,9 +36,9 @@ def main(argv: list[str] | None = None) -> int:
         console.rule("1/4 generating TartanAir-layout scenes")
         generate_dataset(data, envs=ENV_NAMES[: args.envs], trajectories_per_env=args.trajectories,
                          frames=args.frames, size=(480, 640), difficulties=("Easy",), seed=0)
-    console.rule("2/4 come-cache --model vggt-tiny")
-    cfg = BuildConfig(data=data, out=cache, model="vggt-tiny", layers=(LAYER,), segment_length=8, batch_size=2,
-                      workers=2, shard_bytes=64 << 20)
+    console.rule("2/4 come-cache --model vggt-tiny-synthetic")
+    cfg = BuildConfig(data=data, out=cache, model="vggt-tiny-synthetic", layers=(LAYER,), segment_length=8,
+                      batch_size=2, workers=2, shard_bytes=64 << 20)
     report(build_with_progress(cfg, console), cache, console)
 
     console.rule("3/4 come-train fit --config " + args.config)

@@ -12,6 +12,7 @@ Presets: :func:`available` (``vggt``, ``vggt-tiny``, ``pi3``, ``pi3-tiny``). Oth
 :class:`GenericTeacher`.
 """
 
+from . import presets_trained  # noqa: F401  (registers vggt-tiny-synthetic)
 from .checkpoint import CheckpointError, CheckpointInfo, load_checkpoint
 from .generic import GenericTeacher
 from .pi3 import Pi3, Pi3Config, Pi3Teacher

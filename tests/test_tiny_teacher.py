@@ -1,0 +1,87 @@
+"""The shipped ``vggt-tiny-synthetic`` teacher on held-out generated scenes: a confidence that means something."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+import torch
+from scipy.stats import mannwhitneyu, spearmanr
+
+from come_distill.backbones import build
+from come_distill.backbones.presets_trained import VGGT_TINY_SYNTHETIC_CHECKPOINT
+from come_distill.cache.builder import pool_per_patch
+from come_distill.synthetic import SKY_DEPTH
+
+HELDOUT_SEED = 7  # training used seed 0 (envs train###) and its held-out report seed 1 (envs heldout###)
+
+
+def training_script() -> ModuleType:
+    """``data_prep/train_tiny_teacher.py`` as a module (its data loading, metrics and patch labels)."""
+    path = Path(__file__).resolve().parents[1] / "data_prep" / "train_tiny_teacher.py"
+    spec = importlib.util.spec_from_file_location("train_tiny_teacher", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclass looks its module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def script() -> ModuleType:
+    return training_script()
+
+
+@pytest.fixture(scope="module")
+def heldout(script, tmp_path_factory) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Predicted depth, confidence and true depth ``[N, 224, 224]`` on 3 unseen envs (Easy and Hard, 8 frames)."""
+    root = script.generate(tmp_path_factory.mktemp("heldout"), "check", 3, 8, HELDOUT_SEED)
+    teacher = build("vggt-tiny-synthetic")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # on a shared 2-core machine, two threads spin against the other jobs
+    try:
+        outputs = [(*script.predict(teacher.model, frames.images), frames.depth) for frames in script.load(root)]
+    finally:
+        torch.set_num_threads(threads)
+    depth, conf, target = (torch.cat(maps) for maps in zip(*outputs, strict=True))
+    return depth, conf, target
+
+
+def test_preset_loads_the_shipped_weights() -> None:
+    teacher = build("vggt-tiny-synthetic")
+    assert teacher.name == "vggt-tiny-synthetic" and teacher.targets == ("depth",)
+    assert teacher.checkpoint is not None and teacher.checkpoint.path == VGGT_TINY_SYNTHETIC_CHECKPOINT.resolve()
+    assert teacher.default_image_size == (224, 224) and teacher.num_layers == 6
+    with pytest.raises(ValueError, match="depth head only"):
+        build("vggt-tiny-synthetic", targets=["min"])
+    reference = teacher.state_dict()
+    same = build("vggt-tiny", checkpoint=VGGT_TINY_SYNTHETIC_CHECKPOINT, targets=["depth"]).state_dict()
+    assert same.keys() == reference.keys() and all(torch.equal(same[key], reference[key]) for key in same)
+
+
+def test_depth_is_learned(script, heldout) -> None:
+    depth, _, target = heldout
+    error = script.relative_error(depth, target)
+    assert float(error[target < SKY_DEPTH].mean()) < 0.3  # AbsRel on non-sky pixels, median-aligned per frame
+
+
+def test_confidence_is_low_on_sky_and_depth_edges(script, heldout) -> None:
+    _, conf, target = heldout
+    pooled = pool_per_patch(conf[None], 14)[0]
+    labels = script.patch_labels(target)
+    surface = pooled[labels == script.SURFACE].numpy()
+    for label, min_auc in ((script.SKY, 0.9), (script.EDGE, 0.75)):
+        other = pooled[labels == label].numpy()
+        assert len(other) > 50 and len(surface) > 50
+        test = mannwhitneyu(surface, other, alternative="greater")
+        assert test.pvalue < 1e-6
+        assert test.statistic / (len(surface) * len(other)) > min_auc  # P(surface patch > sky/edge patch)
+
+
+def test_confidence_ranks_depth_error(script, heldout) -> None:
+    depth, conf, target = heldout
+    valid = target < SKY_DEPTH
+    error = script.relative_error(depth, target)
+    assert spearmanr(conf[valid].numpy(), error[valid].numpy()).statistic < -0.2
