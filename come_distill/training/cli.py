@@ -9,7 +9,7 @@ from ..data.datamodule import CacheDataModule
 from .module import DistillModule
 from .prediction_writer import PredictionWriter
 
-__all__ = ["DistillCLI", "main"]
+__all__ = ["DistillCLI", "come_train", "main"]
 
 MONITOR = "val/iou@0.5"
 
@@ -40,15 +40,20 @@ class DistillCLI(LightningCLI):
         parser.add_lightning_class_args(PredictionWriter, "predict_writer")
 
 
-def main(args: list[str] | None = None) -> None:
-    """Entry point of `come-train` (fit, validate, test, predict)."""
-    DistillCLI(
+def come_train(args: list[str] | None = None, cli_class: type[DistillCLI] = DistillCLI) -> DistillCLI:
+    """Parse `args` and run them as `come-train` does; the returned CLI's trainer holds the results."""
+    return cli_class(
         DistillModule,
         CacheDataModule,
         seed_everything_default=0,
         save_config_kwargs={"overwrite": True},
         args=args,
     )
+
+
+def main(args: list[str] | None = None) -> None:
+    """Entry point of `come-train` (fit, validate, test, predict)."""
+    come_train(args)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,231 @@
+"""`come-sweep`: ablation grids of `come-train` runs, baselines, result tables and figures (docs/sweeps.md).
+
+come-sweep [run] --config C --grid KEY=V1,V2 ... [--seeds 0,1,2] --out DIR [--jobs N] [--dry-run]
+           [--eval-grid model.group=2x2,3x3] [--ratios 0.2,...] [--sweep SPEC.yaml] [come-train overrides ...]
+come-sweep evaluate --sweep DIR [--group 2x2,3x3,4x4] [--ratios ...]
+come-sweep baselines --cache DIR [--split test] [--layer L] [--target depth] [--group 3x3] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shlex
+import sys
+from pathlib import Path
+from typing import Any
+
+from ..data.cache_reader import Cache
+from ..evaluate import evaluate_baselines, format_table
+from ..masks import MERGE_RATIOS
+from .grid import (
+    GROUP_KEY,
+    Run,
+    SweepError,
+    SweepSpec,
+    check_runs,
+    expand,
+    format_group,
+    load_spec,
+    parse_grid,
+    parse_group,
+    split_values,
+)
+from .report import Entry, aggregate, plot_iou_vs_p, plot_loss_curves, write_results_csv, write_summary
+from .runner import LOG, Outcome, command, execute, plan
+from .scoring import SPLIT, baseline_rows, run_metrics
+from .worker import read_result
+
+__all__ = ["main"]
+
+SWEEP_FILE = "sweep.json"
+"""The sweep's plan (spec and runs with their settings), written before any run starts."""
+
+
+def _ratios(text: str | None) -> tuple[float, ...] | None:
+    """`0.2,0.5` -> (0.2, 0.5)."""
+    return tuple(float(p) for p in split_values(text)) if text else None
+
+
+def _eval_groups(entries: list[str]) -> list[tuple[int, int]]:
+    """`--eval-grid model.group=2x2,3x3` entries -> groups."""
+    groups = []
+    for key, values in parse_grid(entries).items():
+        if key != GROUP_KEY:
+            raise SweepError(f"--eval-grid takes only {GROUP_KEY} (merge ratios: --ratios), not {key!r}")
+        groups += [parse_group(v) for v in values]
+    return groups
+
+
+def _title(out: Path, settings: list[dict[str, Any]]) -> str:
+    """`sweep NAME: cache X (backbone B, layers [...])` for the caches of the finished runs."""
+    caches = []
+    for cache_dir in dict.fromkeys(s["cache_dir"] for s in settings):
+        cache = Cache(cache_dir)
+        shown = cache.root.relative_to(Path.cwd()) if cache.root.is_relative_to(Path.cwd()) else cache.root
+        caches.append(f"cache {shown} (backbone {cache.backbone.get('name', 'unknown')}, layers {cache.layers})")
+    return f"sweep {out.name}: " + "; ".join(caches)
+
+
+def _console_table(
+    entries: list[Entry], baselines: dict[str, dict[str, dict[str, float]]], group: str, ratios: tuple[float, ...]
+) -> str:
+    """format_table of the variants' means over seeds and the baselines at one group."""
+    by_variant: dict[str, list[dict[str, float]]] = {}
+    for e in entries:
+        if e.group == group:
+            by_variant.setdefault(e.run.variant, []).append(e.metrics)
+    rows = {v: {k: c.mean for k, c in aggregate(ms, ratios)[0].items()} for v, ms in by_variant.items()}
+    rows.update({f"baseline: {label}": by_group[group] for label, by_group in baselines.items()})
+    return format_table(rows, ratios)
+
+
+def report_sweep(out: Path, spec: dict[str, Any], outcomes: list[Outcome]) -> int:
+    """Evaluate at every group, add the baselines and write every output; 1 when a run did not finish."""
+    finished = [o for o in outcomes if o.result is not None]
+    failed = [o for o in outcomes if o.result is None]
+    settings = [o.run.settings for o in finished]
+    groups = list(dict.fromkeys([*(tuple(s["group"]) for s in settings), *map(tuple, spec["eval_groups"])]))
+    ratios = tuple(spec["ratios"] or (settings[0]["merge_ratios"] if settings else MERGE_RATIOS))
+    entries = [
+        Entry(o.run, format_group(g), run_metrics(o.run, o.result, g, ratios), o.result)
+        for o in finished
+        for g in groups
+    ]
+    write_results_csv(out / "results.csv", entries, failed, list(spec["grid"]), ratios)
+    if finished:
+        baselines = baseline_rows(settings, groups, ratios, out / "baselines.json")
+        title = _title(out, settings)
+        names = [format_group(g) for g in groups]
+        write_summary(out / "summary.md", title, entries, baselines, failed, names, ratios)
+        plot_iou_vs_p(out / "iou_vs_p.png", title, entries, baselines, names, ratios)
+        plot_loss_curves(out / "loss_curves.png", title, [o.run for o in finished])
+        for name in names:
+            print(f"\n{title}, group {name}, {SPLIT} split (means)\n{_console_table(entries, baselines, name, ratios)}")
+    print(
+        f"\n{len(finished)} runs finished, {len(failed)} failed; outputs in {out}/ "
+        "(results.csv, summary.md, iou_vs_p.png, loss_curves.png)"
+    )
+    for o in failed:
+        print(f"  FAILED {o.run.name}: {o.message} (log: {o.log})")
+    return 1 if failed else 0
+
+
+def _run(argv: list[str]) -> int:
+    """`come-sweep [run]`: check every grid point, run what is not finished, report."""
+    p = argparse.ArgumentParser(
+        prog="come-sweep",
+        allow_abbrev=False,
+        description="Run an ablation grid of come-train runs.",
+        epilog="Any other option (e.g. --trainer.max_steps 100) is passed to every run.",
+    )
+    p.add_argument("--sweep", type=Path, help="sweep YAML (config, grid, seeds, overrides, eval_grid, ratios, out)")
+    p.add_argument("--config", help="come-train config of every run")
+    p.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2", help="a grid axis (repeatable)")
+    p.add_argument("--seeds", help="seeds of every grid point, e.g. 0,1,2 (default 0)")
+    p.add_argument("--out", type=Path, help="sweep directory")
+    p.add_argument("--jobs", type=int, default=1, help="runs at once (default 1)")
+    p.add_argument("--dry-run", action="store_true", help="print the run commands and run nothing")
+    p.add_argument(
+        "--eval-grid",
+        action="append",
+        default=[],
+        metavar="model.group=2x2,3x3",
+        help="group sizes to evaluate every run at, without retraining",
+    )
+    p.add_argument("--ratios", help="merge ratios of the tables and figures (default: the model's)")
+    args, overrides = p.parse_known_args(argv)
+    if args.jobs < 1:
+        p.error("--jobs must be at least 1")
+    spec = load_spec(args.sweep) if args.sweep else SweepSpec()
+    spec.config = args.config or spec.config
+    spec.grid.update(parse_grid(args.grid))
+    spec.seeds = [int(s) for s in split_values(args.seeds)] if args.seeds else spec.seeds
+    spec.overrides += overrides
+    spec.eval_groups = _eval_groups(args.eval_grid) or spec.eval_groups
+    spec.ratios = _ratios(args.ratios) or spec.ratios
+    out = args.out or spec.out
+    if out is None:
+        p.error("--out is required (or `out:` in the sweep file)")
+    runs = check_runs(expand(spec, out), list(spec.grid))
+    if args.dry_run:
+        print("\n".join(shlex.join(command(run)) for run in runs))
+        return 0
+    todo, finished = plan(runs)
+    print(f"{len(runs)} runs: {len(finished)} finished before (skipped), {len(todo)} to run, {args.jobs} at a time")
+    out.mkdir(parents=True, exist_ok=True)
+    saved = {"grid": spec.grid, "seeds": spec.seeds, "eval_groups": spec.eval_groups, "ratios": spec.ratios}
+    (out / SWEEP_FILE).write_text(json.dumps({"spec": saved, "runs": [r.to_json() for r in runs]}, indent=1))
+    outcomes = {o.run.name: o for o in [*finished, *execute(todo, args.jobs)]}
+    return report_sweep(out, saved, [outcomes[run.name] for run in runs])
+
+
+def _evaluate(argv: list[str]) -> int:
+    """`come-sweep evaluate`: evaluate a sweep's finished runs at more groups / ratios and rewrite its outputs."""
+    p = argparse.ArgumentParser(prog="come-sweep evaluate", allow_abbrev=False, description=_evaluate.__doc__)
+    p.add_argument("--sweep", type=Path, required=True, help="sweep directory")
+    p.add_argument("--group", help="group sizes, e.g. 2x2,3x3,4x4 (added to the sweep's)")
+    p.add_argument("--ratios", help="merge ratios, e.g. 0.1,0.2,...")
+    args = p.parse_args(argv)
+    path = args.sweep / SWEEP_FILE
+    if not path.is_file():
+        raise SweepError(f"{args.sweep} is not a sweep directory (no {SWEEP_FILE})")
+    saved = json.loads(path.read_text())
+    spec = saved["spec"]
+    new = [list(parse_group(g)) for g in split_values(args.group)] if args.group else []
+    spec["eval_groups"] = [list(g) for g in dict.fromkeys(map(tuple, [*spec["eval_groups"], *new]))]
+    spec["ratios"] = _ratios(args.ratios) or spec["ratios"]
+    path.write_text(json.dumps(saved, indent=1))
+    outcomes = []
+    for run in map(Run.from_json, saved["runs"]):
+        result = read_result(run.dir)
+        status = "skipped" if result is not None else "failed"
+        outcomes.append(Outcome(run, status, result, run.dir / LOG, "" if result else "not finished"))
+    return report_sweep(args.sweep, spec, outcomes)
+
+
+def _baselines(argv: list[str]) -> int:
+    """`come-sweep baselines`: the training-free baselines on one split of a cache."""
+    p = argparse.ArgumentParser(prog="come-sweep baselines", allow_abbrev=False, description=_baselines.__doc__)
+    p.add_argument("--cache", type=Path, required=True, help="cache directory")
+    p.add_argument("--split", default=SPLIT)
+    p.add_argument("--layer", type=int, help="cached layer (default: the only one)")
+    p.add_argument("--target", default="depth")
+    p.add_argument("--group", default="3x3", help="group size, e.g. 3x3")
+    p.add_argument("--ratios", help="merge ratios (default 0.2,...,0.9)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random baseline")
+    p.add_argument("--out", type=Path, help="write baselines.csv and baselines.md here")
+    args = p.parse_args(argv)
+    ratios = _ratios(args.ratios) or MERGE_RATIOS
+    rows = evaluate_baselines(
+        args.cache, args.split, args.layer, args.target, ratios, parse_group(args.group), args.seed
+    )
+    table = format_table(rows, ratios)
+    print(table)
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "baselines.md").write_text(table + "\n")
+        with (args.out / "baselines.csv").open("w", newline="") as f:
+            writer = csv.DictWriter(f, ["baseline", "split", "group", *next(iter(rows.values()))])
+            writer.writeheader()
+            writer.writerows({"baseline": n, "split": args.split, "group": args.group, **m} for n, m in rows.items())
+    return 0
+
+
+COMMANDS = {"run": _run, "evaluate": _evaluate, "baselines": _baselines}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of `come-sweep`; 0 when every run finished, 1 when one failed, 2 on a bad sweep."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    name = argv.pop(0) if argv and argv[0] in COMMANDS else "run"
+    try:
+        return COMMANDS[name](argv)
+    except SweepError as err:
+        print(f"come-sweep: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

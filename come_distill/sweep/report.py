@@ -1,0 +1,362 @@
+"""A sweep's outputs: results.csv, summary.md (mean and 95% CI per variant), iou_vs_p.png and loss_curves.png.
+
+Figures are plain matplotlib Figures (rendered by Agg; no pyplot state). Each has a sidecar JSON (same name,
+.json) of what its axes hold, read back from the drawn artists.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import statistics
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from matplotlib import colormaps
+from matplotlib.axes import Axes
+from matplotlib.container import ErrorbarContainer
+from matplotlib.figure import Figure
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from ..metrics import Z_95
+from .grid import Run
+from .runner import LOG
+
+__all__ = [
+    "EMA_WEIGHT",
+    "Cell",
+    "Entry",
+    "aggregate",
+    "ema",
+    "loss_curve",
+    "plot_iou_vs_p",
+    "plot_loss_curves",
+    "t_975",
+    "write_results_csv",
+    "write_summary",
+]
+
+T_975 = {
+    1: 12.706205,
+    2: 4.302653,
+    3: 3.182446,
+    4: 2.776445,
+    5: 2.570582,
+    6: 2.446912,
+    7: 2.364624,
+    8: 2.306004,
+    9: 2.262157,
+    10: 2.228139,
+    11: 2.200985,
+    12: 2.178813,
+    13: 2.160369,
+    14: 2.144787,
+    15: 2.131450,
+    16: 2.119905,
+    17: 2.109816,
+    18: 2.100922,
+    19: 2.093024,
+    20: 2.085963,
+    21: 2.079614,
+    22: 2.073873,
+    23: 2.068658,
+    24: 2.063899,
+    25: 2.059539,
+    26: 2.055529,
+    27: 2.051831,
+    28: 2.048407,
+    29: 2.045230,
+    30: 2.042272,
+}
+"""0.975 quantile of Student's t by degrees of freedom (scipy.stats.t.ppf, 6 decimals)."""
+
+EMA_WEIGHT = 0.99
+"""Smoothing of the loss curves, as TensorBoard's slider."""
+
+LOSS_TAG = "train/loss"
+
+BASELINE_MARKERS = ("x", "s", "^", "v", "d", "*", "P", "h")
+"""Baselines are dashed grey lines told apart by their markers."""
+
+
+def t_975(df: int) -> float:
+    """0.975 quantile of Student's t: the table to 30 degrees of freedom, a Cornish-Fisher expansion beyond."""
+    if df in T_975:
+        return T_975[df]
+    z = Z_95
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+
+
+@dataclass(frozen=True)
+class Entry:
+    """A finished run's test metrics at one group size."""
+
+    run: Run
+    group: str
+    metrics: dict[str, float]
+    result: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Cell:
+    """A mean and the half-width of its 95% CI (None where there is none)."""
+
+    mean: float
+    half: float | None
+
+    def __str__(self) -> str:
+        return f"{self.mean:.3f}" if self.half is None else f"{self.mean:.3f} ± {self.half:.3f}"
+
+
+def _metric_names(ratios: tuple[float, ...]) -> list[str]:
+    """Metric keys of a row: IoU at each ratio, mean IoU, Spearman."""
+    return [*(f"iou@{p:g}" for p in ratios), "iou_mean", "spearman"]
+
+
+def aggregate(metrics: list[dict[str, float]], ratios: tuple[float, ...]) -> tuple[dict[str, Cell], str]:
+    """Cells of a variant (or baseline) and what its CI is over.
+
+    Two or more seeds: mean over seeds, t-based CI (t_{0.975, n-1} * sample std / sqrt(n)). One: the test-set
+    CI over segments that MergeMaskIoU reports (normal approximation; none for mean IoU and Spearman).
+    """
+    n = len(metrics)
+    cells = {}
+    for name in _metric_names(ratios):
+        values = [m[name] for m in metrics]
+        if n > 1:
+            cells[name] = Cell(statistics.fmean(values), t_975(n - 1) * statistics.stdev(values) / math.sqrt(n))
+        else:
+            low, high = metrics[0].get(f"{name}_ci_low"), metrics[0].get(f"{name}_ci_high")
+            cells[name] = Cell(values[0], None if low is None else (high - low) / 2)
+    return cells, (f"{n} seeds (t)" if n > 1 else "test segments (normal)")
+
+
+def _variants(entries: list[Entry], group: str) -> dict[str, list[Entry]]:
+    """Entries of one group by variant, in sweep order."""
+    out: dict[str, list[Entry]] = {}
+    for entry in entries:
+        if entry.group == group:
+            out.setdefault(entry.run.variant, []).append(entry)
+    return out
+
+
+def write_results_csv(
+    path: Path, entries: list[Entry], failed: Iterable[Any], grid_keys: list[str], ratios: tuple[float, ...]
+) -> None:
+    """One row per finished run and group (and one per failed run, status `failed`, with its log)."""
+    cis = [f"iou@{p:g}_ci_{side}" for p in ratios for side in ("low", "high")]
+    head = [
+        "run",
+        "variant",
+        *grid_keys,
+        "seed",
+        "group",
+        "status",
+        "steps",
+        "best_checkpoint",
+        *_metric_names(ratios),
+        "wall_time_s",
+        *cis,
+        "log",
+    ]
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, head, restval="")
+        writer.writeheader()
+        for e in entries:
+            writer.writerow(
+                {
+                    "run": e.run.name,
+                    "variant": e.run.variant,
+                    **e.run.values,
+                    "seed": e.run.seed,
+                    "group": e.group,
+                    "status": "finished",
+                    "steps": e.result["steps"],
+                    "best_checkpoint": e.result["best_checkpoint"],
+                    **{k: f"{e.metrics[k]:.6g}" for k in [*_metric_names(ratios), *cis]},
+                    "wall_time_s": f"{e.result['wall_time_s']:.1f}",
+                    "log": str(e.run.dir / LOG),
+                }
+            )
+        for outcome in failed:
+            run = outcome.run
+            writer.writerow(
+                {
+                    "run": run.name,
+                    "variant": run.variant,
+                    **run.values,
+                    "seed": run.seed,
+                    "status": "failed",
+                    "log": str(outcome.log),
+                }
+            )
+
+
+def best_variant(entries: list[Entry], group: str) -> str | None:
+    """The variant with the highest mean IoU (mean over seeds) at `group`."""
+    means = {v: statistics.fmean(e.metrics["iou_mean"] for e in es) for v, es in _variants(entries, group).items()}
+    return max(means, key=means.get) if means else None
+
+
+def write_summary(
+    path: Path,
+    title: str,
+    entries: list[Entry],
+    baselines: dict[str, dict[str, dict[str, float]]],
+    failed: Iterable[Any],
+    groups: list[str],
+    ratios: tuple[float, ...],
+) -> None:
+    """summary.md: per group, one row per variant (mean ± 95% CI half-width) and the baselines; best marked."""
+    head = ["variant", "runs", *(f"IoU@{p:g}" for p in ratios), "mean IoU", "Spearman", "CI over"]
+    lines = [
+        f"# {title}",
+        "",
+        (
+            "Split `test`. Cells: mean ± half-width of the 95% confidence interval. Over seeds (Student t, n-1 "
+            "degrees of freedom) where a variant has two or more seeds; otherwise over test segments (normal "
+            "approximation, as MergeMaskIoU; no interval for mean IoU and Spearman). Best variant (highest mean "
+            "IoU): **bold** ★."
+        ),
+    ]
+    for group in groups:
+        lines += ["", f"## group {group}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        best = best_variant(entries, group)
+        for variant, es in _variants(entries, group).items():
+            cells, over = aggregate([e.metrics for e in es], ratios)
+            name = f"**{variant}** ★" if variant == best else variant
+            lines.append("| " + " | ".join([name, str(len(es)), *map(str, cells.values()), over]) + " |")
+        for label, by_group in baselines.items():
+            cells, over = aggregate([by_group[group]], ratios)
+            lines.append("| " + " | ".join([f"baseline: {label}", "–", *map(str, cells.values()), over]) + " |")
+    failed = list(failed)
+    if failed:
+        lines += ["", "## failed runs", ""]
+        lines += [f"- `{o.run.name}`: {o.message} (log: `{o.log}`)" for o in failed]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _legend_lines(ax: Axes) -> list[dict[str, Any]]:
+    """What an axis's legend shows, read from the drawn artists: label, style, data and error bars."""
+    lines = []
+    for handle, label in zip(*ax.get_legend_handles_labels()):
+        line = handle.lines[0] if isinstance(handle, ErrorbarContainer) else handle
+        entry = {
+            "label": label,
+            "linestyle": line.get_linestyle(),
+            "x": [float(x) for x in line.get_xdata()],
+            "y": [float(y) for y in line.get_ydata()],
+            "yerr": None,
+        }
+        if isinstance(handle, ErrorbarContainer) and handle.lines[2]:
+            entry["yerr"] = [[float(s[0][1]), float(s[1][1])] for s in handle.lines[2][0].get_segments()]
+        lines.append(entry)
+    return lines
+
+
+def _save(fig: Figure, path: Path, title: str) -> None:
+    """Write the PNG and its sidecar JSON of the axes' legend lines."""
+    fig.suptitle(title)
+    panels = [
+        {"title": ax.get_title(), "xlabel": ax.get_xlabel(), "ylabel": ax.get_ylabel(), "lines": _legend_lines(ax)}
+        for ax in fig.axes
+    ]
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    path.with_suffix(".json").write_text(json.dumps({"title": title, "panels": panels}, indent=1))
+
+
+def plot_iou_vs_p(
+    path: Path,
+    title: str,
+    entries: list[Entry],
+    baselines: dict[str, dict[str, dict[str, float]]],
+    groups: list[str],
+    ratios: tuple[float, ...],
+) -> None:
+    """IoU against merge ratio, one panel per group: a line per variant with 95% CI bars, baselines dashed."""
+    fig = Figure(figsize=(6.5 * len(groups) + 2.5, 4.8))
+    axes = fig.subplots(1, len(groups), squeeze=False, sharey=True)
+    keys = [f"iou@{p:g}" for p in ratios]
+    for ax, group in zip(axes[0], groups):
+        for i, (variant, es) in enumerate(_variants(entries, group).items()):
+            cells, _ = aggregate([e.metrics for e in es], ratios)
+            err = [cells[k].half or 0.0 for k in keys]
+            ax.errorbar(
+                ratios,
+                [cells[k].mean for k in keys],
+                yerr=err,
+                label=f"{variant} (n={len(es)})",
+                color=f"C{i % 10}",
+                marker="o",
+                markersize=3,
+                capsize=3,
+            )
+        for j, (label, by_group) in enumerate(baselines.items()):
+            ax.plot(
+                ratios,
+                [by_group[group][k] for k in keys],
+                linestyle="--",
+                color=colormaps["Greys"](0.4 + 0.5 * j / max(1, len(baselines) - 1)),
+                marker=BASELINE_MARKERS[j % len(BASELINE_MARKERS)],
+                markersize=4,
+                label=f"baseline: {label}",
+            )
+        ax.set(title=f"group {group}", xlabel="merge ratio p", ylim=(0.0, 1.05))
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("merge-mask IoU with the teacher (test)")
+    handles, labels = axes[0][-1].get_legend_handles_labels()
+    order = sorted(range(len(labels)), key=lambda i: labels[i].startswith("baseline: "))  # variants first
+    axes[0][-1].legend(
+        [handles[i] for i in order],
+        [labels[i] for i in order],
+        loc="center left",
+        bbox_to_anchor=(1.02, 0.5),
+        fontsize="small",
+    )
+    _save(fig, path, title)
+
+
+def ema(values: list[float], weight: float = EMA_WEIGHT) -> list[float]:
+    """TensorBoard's smoothing: an exponential moving average debiased by 1 - weight^n (so it starts at the data)."""
+    out, last = [], 0.0
+    for n, value in enumerate(values, 1):
+        last = weight * last + (1 - weight) * value
+        out.append(last / (1 - weight**n))
+    return out
+
+
+def loss_curve(run_dir: Path, tag: str = LOSS_TAG) -> dict[int, float]:
+    """{step: value} of a scalar from a run's TensorBoard event files."""
+    curve: dict[int, float] = {}
+    for events in sorted(run_dir.rglob("events.out.tfevents.*")):
+        acc = EventAccumulator(str(events), size_guidance={"scalars": 0})
+        acc.Reload()
+        if tag in acc.Tags()["scalars"]:
+            curve.update({e.step: e.value for e in acc.Scalars(tag)})
+    return curve
+
+
+def plot_loss_curves(path: Path, title: str, runs: list[Run]) -> None:
+    """train/loss against step (EMA 0.99, debiased), a line per variant (mean over its seeds), a panel per loss."""
+    losses = list(dict.fromkeys(run.settings["loss"] for run in runs))
+    fig = Figure(figsize=(6.5 * len(losses) + 2.5, 4.8))
+    axes = fig.subplots(1, len(losses), squeeze=False)
+    variants = list(dict.fromkeys(run.variant for run in runs))
+    for ax, loss in zip(axes[0], losses):
+        for variant in variants:
+            smoothed = []
+            for run in runs:
+                if run.variant == variant and run.settings["loss"] == loss:
+                    curve = dict(sorted(loss_curve(run.dir).items()))
+                    smoothed.append(dict(zip(curve, ema(list(curve.values())))))
+            steps = sorted(set.intersection(*(set(s) for s in smoothed))) if smoothed else []
+            if steps:
+                mean = [statistics.fmean(s[step] for s in smoothed) for step in steps]
+                ax.plot(steps, mean, color=f"C{variants.index(variant) % 10}", label=f"{variant} (n={len(smoothed)})")
+        ax.set(title=f"loss {loss}", xlabel="step", ylabel=f"{LOSS_TAG} (EMA {EMA_WEIGHT}, debiased)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize="small")
+    _save(fig, path, title)

@@ -1,0 +1,93 @@
+"""Sweep runs as worker subprocesses: resume, N at a time, a failure reported and survived."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .grid import Run, SweepError
+from .worker import read_result
+
+__all__ = ["LOG", "Outcome", "command", "execute", "plan"]
+
+LOG = "log.txt"
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What became of a run: `done` (ran now), `skipped` (finished before) or `failed`."""
+
+    run: Run
+    status: str
+    result: dict[str, Any] | None
+    log: Path
+    message: str = ""
+
+
+def command(run: Run) -> list[str]:
+    """The worker command line of a run (fit, test, result.json)."""
+    return [sys.executable, "-m", "come_distill.sweep.worker", str(run.dir), *run.args]
+
+
+def plan(runs: list[Run]) -> tuple[list[Run], list[Outcome]]:
+    """Runs still to do, and those finished before; a run finished with other arguments is refused."""
+    todo, finished = [], []
+    for run in runs:
+        result = read_result(run.dir)
+        if result is None:
+            todo.append(run)
+        elif result["args"] != run.args:
+            raise SweepError(
+                f"{run.dir} finished with other arguments ({' '.join(result['args'])}); "
+                "use another --out, or delete that run to redo it"
+            )
+        else:
+            finished.append(Outcome(run, "skipped", result, run.dir / LOG))
+    return todo, finished
+
+
+def _last_line(path: Path) -> str:
+    """The last non-empty line of a log (where a traceback names its error)."""
+    lines = [line for line in path.read_text(errors="replace").splitlines() if line.strip()]
+    return lines[-1].strip() if lines else "(empty log)"
+
+
+def _run_one(run: Run, env: dict[str, str]) -> Outcome:
+    """Redo a run from a clean directory; its output goes to its log."""
+    if run.dir.exists():
+        shutil.rmtree(run.dir)  # an unfinished run's partial directory
+    run.dir.mkdir(parents=True)
+    log = run.dir / LOG
+    with log.open("w") as f:
+        code = subprocess.run(command(run), check=False, stdout=f, stderr=subprocess.STDOUT, env=env).returncode
+    result = read_result(run.dir)
+    if code == 0 and result is not None:
+        return Outcome(run, "done", result, log)
+    return Outcome(run, "failed", None, log, f"exit code {code}: {_last_line(log)}")
+
+
+def execute(todo: list[Run], jobs: int = 1, echo: Callable[[str], None] = print) -> list[Outcome]:
+    """Run `todo`, `jobs` at a time; CPU threads are shared out among them unless OMP_NUM_THREADS is set."""
+    env = dict(os.environ)
+    env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // jobs)))
+    outcomes = []
+    start = time.perf_counter()
+    with ThreadPoolExecutor(max(1, jobs)) as pool:
+        futures = [pool.submit(_run_one, run, env) for run in todo]
+        for i, future in enumerate(as_completed(futures), 1):
+            outcome = future.result()
+            outcomes.append(outcome)
+            elapsed = f"{time.perf_counter() - start:.0f} s"
+            if outcome.status == "done":
+                echo(f"[{i}/{len(todo)}] done {outcome.run.name} ({elapsed})")
+            else:
+                echo(f"[{i}/{len(todo)}] FAILED {outcome.run.name}: {outcome.message}\n    log: {outcome.log}")
+    return outcomes

@@ -1,0 +1,97 @@
+"""Evaluation knobs without retraining: a run's best checkpoint, and the baselines, at any group and merge ratios."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ..data.cache_reader import Cache
+from ..evaluate import BASELINES, evaluate_baselines, evaluate_scorer
+from ..export import load_predictor
+from .grid import Run, format_group
+
+__all__ = ["FEATURE_BASELINES", "SPLIT", "baseline_rows", "evaluate_checkpoint", "run_metrics"]
+
+SPLIT = "test"
+"""The split every number of a sweep is measured on (what `come-train test` reads)."""
+
+FEATURE_BASELINES = ("feature_norm", "similarity")
+"""Baselines that read the features, so differ by layer; the others (random, teacher) do not."""
+
+
+def evaluate_checkpoint(
+    checkpoint: str, settings: dict[str, Any], group: tuple[int, int], ratios: tuple[float, ...]
+) -> dict[str, float]:
+    """Test metrics of a trained predictor on its run's cache, layer and target, at `group` and `ratios`."""
+    model, _ = load_predictor(checkpoint)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    model = model.to(device).eval()
+    cache = Cache(settings["cache_dir"])
+
+    @torch.no_grad()
+    def scorer(features: Tensor, target: Tensor) -> Tensor:
+        return model(features.to(device)).float().cpu()
+
+    layer = cache.check_layer(settings["layer"])
+    return evaluate_scorer(cache, SPLIT, layer, settings["target"], scorer, ratios, group)
+
+
+def run_metrics(
+    run: Run, result: dict[str, Any], group: tuple[int, int], ratios: tuple[float, ...]
+) -> dict[str, float]:
+    """A finished run's metrics at `group`: its own test where that covers it, else evaluated once and kept in eval/."""
+    own = run.settings
+    if list(group) == own["group"] and set(ratios) <= set(own["merge_ratios"]):
+        return result["metrics"]
+    path = run.dir / "eval" / f"group={format_group(group)}.json"
+    kept = json.loads(path.read_text()) if path.is_file() else {}
+    if kept.get("checkpoint") == result["best_checkpoint"] and set(ratios) <= set(kept["ratios"]):
+        return kept["metrics"]
+    metrics = evaluate_checkpoint(result["best_checkpoint"], own, group, ratios)
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(json.dumps({"checkpoint": result["best_checkpoint"], "ratios": list(ratios), "metrics": metrics}))
+    return metrics
+
+
+def _contexts(settings: list[dict[str, Any]]) -> list[tuple[str, int, str]]:
+    """Distinct (cache, resolved layer, target) of finished runs."""
+    return sorted({(s["cache_dir"], Cache(s["cache_dir"]).check_layer(s["layer"]), s["target"]) for s in settings})
+
+
+def _label(name: str, context: dict[str, Any], varying: list[str]) -> str:
+    """`feature_norm (layer 6)`: the baseline and what tells it apart from its siblings."""
+    shown = {"cache": lambda c: Path(c).name, "layer": str, "target": str}
+    details = ", ".join(f"{f} {shown[f](context[f])}" for f in varying)
+    return f"{name} ({details})" if details else name
+
+
+def baseline_rows(
+    settings: list[dict[str, Any]], groups: list[tuple[int, int]], ratios: tuple[float, ...], store: Path
+) -> dict[str, dict[str, dict[str, float]]]:
+    """{label: {group: metrics}} for every baseline on the caches, layers and targets of `settings`; kept in `store`."""
+    kept: dict[str, Any] = json.loads(store.read_text()) if store.is_file() else {}
+    rows: dict[str, dict[str, dict[str, float]]] = {}
+    for name in BASELINES:
+        fields = ["cache", "layer", "target"] if name in FEATURE_BASELINES else ["cache", "target"]
+        contexts: dict[tuple, dict[str, Any]] = {}
+        for cache, layer, target in _contexts(settings):
+            context = {"cache": cache, "layer": layer, "target": target}
+            contexts.setdefault(tuple(context[f] for f in fields), context)
+        varying = [f for i, f in enumerate(fields) if len({ident[i] for ident in contexts}) > 1]
+        for context in contexts.values():
+            label = _label(name, context, varying)
+            rows[label] = {}
+            for group in groups:
+                key = f"{name}|{context['cache']}|layer={context['layer']}|{context['target']}|{format_group(group)}"
+                if key not in kept or not set(ratios) <= set(kept[key]["ratios"]):
+                    metrics = evaluate_baselines(
+                        context["cache"], SPLIT, context["layer"], context["target"], ratios, group, names=(name,)
+                    )[name]
+                    kept[key] = {"ratios": list(ratios), "metrics": metrics}
+                rows[label][format_group(group)] = kept[key]["metrics"]
+    store.write_text(json.dumps(kept, indent=1))
+    return rows

@@ -1,0 +1,223 @@
+"""`come-sweep` end to end: a real 2 layers x 2 losses sweep on a small cache, its outputs, resume and checks."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import statistics
+import sys
+
+import pytest
+from PIL import Image
+from scipy import stats
+from synthetic_cache import make_cache
+
+from come_distill.masks import MERGE_RATIOS
+from come_distill.sweep.cli import main
+from come_distill.sweep.grid import Run
+from come_distill.sweep.report import aggregate, ema, loss_curve, t_975
+from come_distill.sweep.scoring import evaluate_checkpoint
+
+COMMON = [
+    "--trainer.max_steps", "20", "--trainer.val_check_interval", "10", "--trainer.check_val_every_n_epoch", "null",
+    "--trainer.log_every_n_steps", "2", "--trainer.accelerator", "cpu", "--trainer.enable_model_summary", "false",
+    "--model.latent_dim", "16", "--model.num_pairs", "1024", "--data.num_workers", "0", "--data.batch_size", "4",
+]
+VARIANTS = [f"data.layer={layer},model.loss={loss}" for layer in (2, 4) for loss in ("ranking", "mse")]
+FAILING = [f"data.layer={layer},model.loss=bogus,seed=0" for layer in (2, 4)]
+
+
+def run_main(*args: str) -> tuple[int, str, str]:
+    """come-sweep's exit code, stdout and stderr."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(list(args))
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return make_cache(tmp_path_factory.mktemp("cache") / "c", layers=(2, 4), counts={"train": 16, "val": 4, "test": 8})
+
+
+def sweep_args(cache, out, losses: str = "ranking,mse,bogus") -> list[str]:
+    return ["--grid", "data.layer=2,4", "--grid", f"model.loss={losses}", "--out", str(out), "--jobs", "2",
+            "--eval-grid", "model.group=2x2", "--data.cache_dir", str(cache), *COMMON]
+
+
+@pytest.fixture(scope="module")
+def sweep(cache, tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "s"
+    code, stdout, _ = run_main(*sweep_args(cache, out))
+    return out, code, stdout
+
+
+def read_csv(path):
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_a_failing_point_is_reported_and_the_others_finish(sweep):
+    out, code, stdout = sweep
+    assert code == 1
+    assert "6 runs: 0 finished before (skipped), 6 to run, 2 at a time" in stdout
+    for name in FAILING:
+        log = out / "runs" / name / "log.txt"
+        assert f"FAILED {name}: exit code 1: KeyError: \"unknown loss 'bogus'" in stdout and str(log) in stdout
+        assert "unknown loss 'bogus'" in log.read_text()
+    assert stdout.count("] done ") == 4
+
+
+def test_results_csv_has_a_row_per_run_and_group(sweep):
+    out, _, _ = sweep
+    rows = read_csv(out / "results.csv")
+    columns = {"run", "variant", "data.layer", "model.loss", "seed", "group", "status", "steps", "best_checkpoint",
+               "iou_mean", "spearman", "wall_time_s", "log", *(f"iou@{p:g}" for p in MERGE_RATIOS)}
+    assert columns <= set(rows[0])
+    finished = [r for r in rows if r["status"] == "finished"]
+    assert sorted((r["variant"], r["group"]) for r in finished) == sorted((v, g) for v in VARIANTS for g in ("3x3", "2x2"))
+    for r in finished:
+        assert r["steps"] == "20" and r["seed"] == "0" and float(r["wall_time_s"]) > 0
+        assert r["best_checkpoint"].endswith(".ckpt") and 0 <= float(r["iou@0.5"]) <= 1
+    assert sorted(r["run"] for r in rows if r["status"] == "failed") == FAILING
+
+
+def test_checkpoint_evaluation_reproduces_the_runs_own_test(sweep):
+    out, _, _ = sweep
+    saved = json.loads((out / "sweep.json").read_text())
+    run = next(Run.from_json(r) for r in saved["runs"] if r["variant"] == VARIANTS[0])
+    row = next(r for r in read_csv(out / "results.csv") if r["run"] == run.name and r["group"] == "3x3")
+    again = evaluate_checkpoint(row["best_checkpoint"], run.settings, (3, 3), MERGE_RATIOS)
+    for key in ("iou@0.2", "iou@0.5", "iou@0.9", "spearman"):
+        assert again[key] == pytest.approx(float(row[key]), abs=1e-5)
+
+
+def test_summary_has_variants_baselines_and_the_best_marked(sweep):
+    out, _, _ = sweep
+    summary = (out / "summary.md").read_text()
+    sections = summary.split("## group ")[1:]
+    assert [s.split("\n", 1)[0] for s in sections] == ["3x3", "2x2"]
+    for section in sections:
+        assert all(f"| {v} |" in section or f"| **{v}** ★ |" in section for v in VARIANTS)
+        assert section.count("★") == 1
+        for baseline in ("random", "teacher", "feature_norm (layer 2)", "similarity (layer 4)"):
+            assert f"| baseline: {baseline} |" in section
+        teacher = next(line for line in section.splitlines() if line.startswith("| baseline: teacher"))
+        assert "| 1.000 | 1.000 |" in teacher
+    assert "test segments (normal)" in summary  # one seed: the CI over segments
+    for name in FAILING:
+        assert f"`{name}`" in summary
+
+
+def test_figures_decode_and_hold_what_was_swept(sweep, cache):
+    out, _, _ = sweep
+    for name in ("iou_vs_p.png", "loss_curves.png"):
+        with Image.open(out / name) as image:
+            image.verify()
+    iou = json.loads((out / "iou_vs_p.json").read_text())
+    assert f"cache {cache} (backbone synthetic, layers [2, 4])" in iou["title"]
+    assert [p["title"] for p in iou["panels"]] == ["group 3x3", "group 2x2"]
+    for panel in iou["panels"]:
+        solid = [line for line in panel["lines"] if line["linestyle"] == "-"]
+        dashed = [line for line in panel["lines"] if line["linestyle"] == "--"]
+        assert sorted(line["label"] for line in solid) == sorted(f"{v} (n=1)" for v in VARIANTS)
+        assert all(line["yerr"] is not None and line["x"] == list(MERGE_RATIOS) for line in solid)
+        assert len(dashed) == 6  # random, teacher, feature_norm and similarity at each layer
+        teacher = next(line for line in dashed if line["label"] == "baseline: teacher")
+        assert teacher["y"] == [1.0] * len(MERGE_RATIOS)
+    curves = json.loads((out / "loss_curves.json").read_text())
+    assert [p["title"] for p in curves["panels"]] == ["loss ranking", "loss mse"]
+    assert all(len(p["lines"]) == 2 and p["xlabel"] == "step" for p in curves["panels"])
+    line = curves["panels"][0]["lines"][0]
+    raw = loss_curve(out / "runs" / "data.layer=2,model.loss=ranking,seed=0")
+    assert line["label"] == "data.layer=2,model.loss=ranking (n=1)" and line["x"] == sorted(raw) and max(raw) <= 19
+    assert line["y"] == pytest.approx(ema([raw[s] for s in sorted(raw)]), rel=1e-6)
+
+
+def test_rerun_skips_finished_runs_and_redoes_unfinished(sweep, cache):
+    out, _, _ = sweep
+    results = {r: (out / "runs" / f"{r},seed=0" / "result.json").stat().st_mtime_ns for r in VARIANTS}
+    stray = out / "runs" / FAILING[0] / "partial.ckpt"
+    stray.write_text("left over")
+    code, stdout, _ = run_main(*sweep_args(cache, out))
+    assert code == 1
+    assert "6 runs: 4 finished before (skipped), 2 to run, 2 at a time" in stdout
+    assert results == {r: (out / "runs" / f"{r},seed=0" / "result.json").stat().st_mtime_ns for r in VARIANTS}
+    assert not stray.exists() and (out / "runs" / FAILING[0] / "log.txt").is_file()
+
+
+def test_finished_run_with_other_arguments_is_refused(sweep, cache):
+    out, _, _ = sweep
+    code, _, stderr = run_main(*sweep_args(cache, out, "ranking"), "--trainer.max_steps", "30")
+    assert code == 2 and "finished with other arguments" in stderr
+
+
+def test_evaluate_adds_a_group_without_retraining(sweep):
+    out, _, _ = sweep
+    code, stdout, _ = run_main("evaluate", "--sweep", str(out), "--group", "4x4")
+    assert code == 1 and "group 4x4" in stdout  # the failed points are still unfinished
+    rows = read_csv(out / "results.csv")
+    assert sorted(r["variant"] for r in rows if r["group"] == "4x4") == sorted(VARIANTS)
+    panels = json.loads((out / "iou_vs_p.json").read_text())["panels"]
+    assert [p["title"] for p in panels] == ["group 3x3", "group 2x2", "group 4x4"]
+
+
+def test_unknown_grid_key_is_an_error_before_anything_runs(cache, tmp_path):
+    out = tmp_path / "s"
+    code, _, stderr = run_main("--grid", "data.layr=2,4", "--out", str(out), "--data.cache_dir", str(cache))
+    assert code == 2 and "unknown grid key 'data.layr'" in stderr and "did you mean data.layer" in stderr
+    code, _, stderr = run_main("--grid", "data.layer=2,two", "--out", str(out), "--data.cache_dir", str(cache))
+    assert code == 2 and "grid point data.layer=two" in stderr and 'Parser key "data.layer"' in stderr
+    code, _, stderr = run_main("--grid", "data.layer=2", "--out", str(out), "--trainer.max_stepz", "3",
+                               "--data.cache_dir", str(cache))
+    assert code == 2 and "unknown override key 'trainer.max_stepz'" in stderr and "trainer.max_steps" in stderr
+    assert not out.exists()
+
+
+def test_dry_run_prints_the_commands_and_runs_nothing(cache, tmp_path):
+    out = tmp_path / "s"
+    code, stdout, _ = run_main(*sweep_args(cache, out, "ranking,mse"), "--seeds", "0,1", "--dry-run")
+    lines = stdout.strip().splitlines()
+    assert code == 0 and len(lines) == 8 and not out.exists()
+    assert all(line.startswith(f"{sys.executable} -m come_distill.sweep.worker {out}/runs/data.layer=") for line in lines)
+    assert "--data.layer 4 --model.loss mse --seed_everything 1 --data.seed 1" in lines[-1]
+
+
+def test_sweep_file_with_command_line_overrides(cache, tmp_path):
+    spec = tmp_path / "loss.yaml"
+    spec.write_text(f"grid:\n  model.loss: [ranking, mse]\n  model.group: [2x2]\nseeds: [0, 1, 2]\n"
+                    f"overrides:\n  data.cache_dir: {cache}\n  data.layer: 4\nout: {tmp_path / 'from-file'}\n")
+    code, stdout, _ = run_main("--sweep", str(spec), "--seeds", "5", "--out", str(tmp_path / "s"), "--dry-run")
+    lines = stdout.strip().splitlines()
+    assert code == 0 and len(lines) == 2
+    assert f"--data.cache_dir {cache} --data.layer 4 --model.loss mse --model.group '[2, 2]'" in lines[1]
+    assert "runs/model.loss=mse,model.group=2x2,seed=5 " in lines[1]
+    spec.write_text("grids: {}\n")
+    code, _, stderr = run_main("--sweep", str(spec), "--dry-run")
+    assert code == 2 and "unknown keys ['grids']" in stderr
+
+
+def test_baselines_command(cache, tmp_path):
+    code, stdout, _ = run_main("baselines", "--cache", str(cache), "--layer", "4", "--group", "2x2", "--out", str(tmp_path))
+    assert code == 0 and "| teacher | 1.000 |" in stdout
+    rows = read_csv(tmp_path / "baselines.csv")
+    assert [r["baseline"] for r in rows] == ["random", "feature_norm", "similarity", "teacher"]
+    assert rows[0]["group"] == "2x2" and float(rows[-1]["iou_mean"]) == 1.0
+    assert (tmp_path / "baselines.md").read_text().strip() in stdout
+
+
+def test_t_quantile_and_seed_interval():
+    for df in (1, 2, 5, 30, 31, 45, 100):
+        assert t_975(df) == pytest.approx(stats.t.ppf(0.975, df), rel=1e-4)
+    runs = [{"iou@0.5": v, "iou_mean": v, "spearman": v} for v in (0.5, 0.6, 0.7)]
+    cells, over = aggregate(runs, (0.5,))
+    assert over == "3 seeds (t)" and cells["iou@0.5"].mean == pytest.approx(0.6)
+    assert cells["iou@0.5"].half == pytest.approx(stats.t.ppf(0.975, 2) * statistics.stdev([0.5, 0.6, 0.7]) / 3**0.5)
+
+
+def test_ema_is_tensorboards_debiased_smoothing():
+    assert ema([2.0, 2.0, 2.0]) == pytest.approx([2.0, 2.0, 2.0])
+    smoothed = ema([1.0, 0.0])
+    assert smoothed[0] == 1.0 and smoothed[1] == pytest.approx(0.99 * 0.01 / (1 - 0.99**2))
