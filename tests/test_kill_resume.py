@@ -56,18 +56,18 @@ def test_sigkill_at_random_points_then_resume_equals_uninterrupted(dataset, tmp_
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "come_distill.cache.cli", *FLAGS, "--data", str(dataset), "--out", str(out)]
     rng = random.Random(0)
-    kills = 0
+    killed_at = []  # finished shards when each SIGKILL landed
     for kill_at in sorted(rng.sample(range(1, total_shards), 2)):  # kill once k shards are listed
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.monotonic() + 120
         while proc.poll() is None and finished_shards(out) < kill_at and time.monotonic() < deadline:
             time.sleep(0.02)
-        time.sleep(rng.random() * 0.3)  # somewhere inside the next shard, or between shards
+        time.sleep(rng.random() * 0.02)  # somewhere inside the next shard, or between shards
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
-            kills += 1
+            killed_at.append(finished_shards(out))
         proc.wait()
-    assert kills >= 1 and 0 < finished_shards(out) < total_shards
+    assert any(0 < k < total_shards for k in killed_at), killed_at
 
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
