@@ -13,9 +13,10 @@ from __future__ import annotations
 import hashlib
 import os
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import torch
 from torch import Tensor, nn
@@ -169,3 +170,26 @@ def load_checkpoint(
     state = check_state_dict(model, read_state_dict(path), ignore_prefixes, source=f"checkpoint {path}")
     model.load_state_dict(state, assign=assign)
     return CheckpointInfo(path=path.resolve(), sha256=file_sha256(path))
+
+
+M = TypeVar("M", bound=nn.Module)
+
+
+def build_network(
+    factory: Callable[[], M], checkpoint: str | os.PathLike[str] | None, seed: int,
+    ignore_prefixes: Callable[[M], Sequence[str]] = lambda model: (),
+) -> tuple[M, CheckpointInfo | None]:
+    """The network `factory` makes: seeded weights without a checkpoint; with one, built on the meta device
+    and given the checkpoint's tensors (as float32), so a 1B-parameter model is never initialised for nothing.
+
+    The checkpoint is located (and downloaded) before the network is built, so a missing file fails fast.
+    """
+    if checkpoint is None:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            return factory(), None
+    path = resolve_checkpoint(checkpoint)
+    with torch.device("meta"):
+        model = factory()
+    info = load_checkpoint(model, path, ignore_prefixes(model), assign=True)
+    return model.float(), info

@@ -28,6 +28,17 @@ DINOV2_SIZES: dict[str, tuple[int, int, int]] = {
 }
 
 
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def imagenet_normalize(images: Tensor) -> Tensor:
+    """RGB in [0, 1] ``[..., 3, H, W]`` -> the ImageNet-standardised input DINOv2 encoders expect."""
+    mean = images.new_tensor(IMAGENET_MEAN).view(3, 1, 1)
+    std = images.new_tensor(IMAGENET_STD).view(3, 1, 1)
+    return (images - mean) / std
+
+
 class DINOv2(nn.Module):
     """DINOv2 ViT: ``[cls, registers..., patches...]`` tokens through pre-norm blocks.
 

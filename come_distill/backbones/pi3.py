@@ -21,8 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .checkpoint import CheckpointInfo, load_checkpoint, resolve_checkpoint
-from .dinov2 import DINOV2_SIZES, DINOv2
+from .checkpoint import CheckpointInfo, build_network
+from .dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
 from .layers import Block, RotaryPositionEmbedding2D, patch_positions
 from .registry import register_teacher
 from .teacher import Teacher
@@ -48,8 +48,6 @@ PI3_TARGETS = ("depth", "point")
 #: Checkpoint keys (prefixes) of released parts this project never builds.
 UNBUILT_PREFIXES = ("point_decoder.", "point_head.", "camera_decoder.", "camera_head.", "image_mean", "image_std")
 
-_IMAGENET_MEAN = (0.485, 0.456, 0.406)
-_IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 @dataclass
@@ -254,8 +252,7 @@ class Pi3(nn.Module):
         """
         batch, frames, _, height, width = images.shape
         grid = (height // self.config.patch_size, width // self.config.patch_size)
-        mean, std = images.new_tensor(_IMAGENET_MEAN), images.new_tensor(_IMAGENET_STD)
-        x = ((images - mean.view(3, 1, 1)) / std.view(3, 1, 1)).reshape(batch * frames, 3, height, width)
+        x = imagenet_normalize(images).reshape(batch * frames, 3, height, width)
         patches, encoded = self.encoder(x, layers, final=confidence)
         output = Pi3Output(features={layer: t.reshape(batch, frames, *grid, -1) for layer, t in encoded.items()})
         if patches is None:
@@ -311,23 +308,10 @@ def build_pi3_teacher(
     targets: Collection[str] | None = None,
     seed: int = 0,
 ) -> Pi3Teacher:
-    """Build a Pi3 teacher: load ``checkpoint`` if given, else initialise with ``seed``.
-
-    Every target needs the same network; ``targets`` are only validated. The checkpoint is
-    located (and downloaded) before the network is built, so a missing file fails fast; with a
-    checkpoint the network is built on the meta device and takes the checkpoint's tensors (as
-    float32) without a random initialisation first.
-    """
+    """Build a Pi3 teacher: ``checkpoint``'s weights, else seeded ones. Every target needs the same network."""
     _check_targets(targets)
-    if checkpoint is None:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            return Pi3Teacher(Pi3(config), name=name)
-    path = resolve_checkpoint(checkpoint)
-    with torch.device("meta"):
-        model = Pi3(config)
-    info = load_checkpoint(model, path, UNBUILT_PREFIXES, assign=True)
-    return Pi3Teacher(model.float(), name=name, checkpoint=info)
+    model, info = build_network(lambda: Pi3(config), checkpoint, seed, lambda m: UNBUILT_PREFIXES)
+    return Pi3Teacher(model, name=name, checkpoint=info)
 
 
 @register_teacher("pi3")

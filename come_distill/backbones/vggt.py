@@ -15,8 +15,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .checkpoint import CheckpointInfo, load_checkpoint, resolve_checkpoint
-from .dinov2 import DINOV2_SIZES, DINOv2
+from .checkpoint import CheckpointInfo, build_network
+from .dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
 from .dpt import DPTHead
 from .layers import Block, RotaryPositionEmbedding2D, patch_positions
 from .registry import register_teacher
@@ -33,8 +33,6 @@ UNBUILT_HEAD_PREFIXES = ("camera_head.", "track_head.")
 #: Hugging Face repo id of the released VGGT-1B weights.
 VGGT_1B_CHECKPOINT = "facebook/VGGT-1B"
 
-_RESNET_MEAN = (0.485, 0.456, 0.406)
-_RESNET_STD = (0.229, 0.224, 0.225)
 
 
 @dataclass
@@ -191,8 +189,6 @@ class Aggregator(nn.Module):
         self.global_blocks = nn.ModuleList(block() for _ in range(config.depth))
         self.camera_token = nn.Parameter(torch.randn(1, 2, 1, config.embed_dim) * 1e-6)
         self.register_token = nn.Parameter(torch.randn(1, 2, config.num_register_tokens, config.embed_dim) * 1e-6)
-        self.register_buffer("_resnet_mean", torch.tensor(_RESNET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
-        self.register_buffer("_resnet_std", torch.tensor(_RESNET_STD).view(1, 1, 3, 1, 1), persistent=False)
 
     def forward(
         self, images: Tensor, layers: Collection[int] = (), keep: Collection[int] = ()
@@ -210,7 +206,7 @@ class Aggregator(nn.Module):
             latter the frame and global outputs of block ``index`` concatenated, patch tokens only.
         """
         batch, frames, _, height, width = images.shape
-        x = ((images - self._resnet_mean) / self._resnet_std).reshape(batch * frames, 3, height, width)
+        x = imagenet_normalize(images).reshape(batch * frames, 3, height, width)
         if not keep:
             _, encoded = self.patch_embed(x, layers, final=False)
             return encoded, {}
@@ -371,17 +367,9 @@ def build_vggt_teacher(
     targets: Sequence[str] | None = None,
     seed: int = 0,
 ) -> VGGTTeacher:
-    """Build a VGGT teacher: initialise with ``seed`` (reference scheme), then load ``checkpoint`` if given.
-
-    The checkpoint is located (and downloaded) before the network is built, so a missing
-    file fails fast.
-    """
+    """Build a VGGT teacher with the heads ``targets`` need: ``checkpoint``'s weights, else seeded ones."""
     heads = heads_for(targets)
-    path = resolve_checkpoint(checkpoint) if checkpoint is not None else None
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        model = VGGT(config, heads)
-    info = load_checkpoint(model, path, model.unused_checkpoint_prefixes) if path is not None else None
+    model, info = build_network(lambda: VGGT(config, heads), checkpoint, seed, lambda m: m.unused_checkpoint_prefixes)
     return VGGTTeacher(model, name=name, checkpoint=info)
 
 
