@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from .checkpoint import CheckpointInfo, build_network
 from .dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
 from .layers import Block, RotaryPositionEmbedding2D, patch_positions
-from .registry import register_teacher
+from .registry import register_preset
 from .teacher import Teacher
 
 __all__ = [
@@ -314,28 +314,8 @@ def build_pi3_teacher(
     return Pi3Teacher(model, name=name, checkpoint=info)
 
 
-@register_teacher("pi3")
-def pi3(
-    checkpoint: str | os.PathLike[str] | None = None,
-    *,
-    targets: Collection[str] | None = None,
-    pretrained: bool = True,
-    seed: int = 0,
-    **overrides: Any,
-) -> Pi3Teacher:
-    """Pi3. ``checkpoint=None`` loads :data:`PI3_CHECKPOINT` (``pretrained=False``: seeded random weights)."""
-    if checkpoint is None and pretrained:
-        checkpoint = PI3_CHECKPOINT
-    return build_pi3_teacher("pi3", Pi3Config(**overrides), checkpoint, targets, seed)
-
-
-@register_teacher("pi3-tiny")
-def pi3_tiny(
-    checkpoint: str | os.PathLike[str] | None = None,
-    *,
-    targets: Collection[str] | None = None,
-    seed: int = 0,
-    **overrides: Any,
-) -> Pi3Teacher:
-    """Tiny Pi3 (:data:`PI3_TINY`) for tests; seeded random weights unless ``checkpoint``."""
-    return build_pi3_teacher("pi3-tiny", Pi3Config(**{**PI3_TINY, **overrides}), checkpoint, targets, seed)
+register_preset(
+    "pi3", build_pi3_teacher, Pi3Config, default_checkpoint=PI3_CHECKPOINT,
+    doc="Pi3. ``checkpoint=None`` loads :data:`PI3_CHECKPOINT` (``pretrained=False``: seeded random weights).",
+)
+register_preset("pi3-tiny", build_pi3_teacher, Pi3Config, PI3_TINY, doc="Tiny Pi3 (:data:`PI3_TINY`) for tests; seeded random weights unless ``checkpoint``.")

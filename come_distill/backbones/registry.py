@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
 from .teacher import Teacher
 
-__all__ = ["available", "build", "register_teacher"]
+__all__ = ["available", "build", "register_preset", "register_teacher"]
 
 TeacherFactory = Callable[..., Teacher]
 F = TypeVar("F", bound=TeacherFactory)
@@ -26,6 +26,35 @@ def register_teacher(name: str) -> Callable[[F], F]:
         return factory
 
     return decorator
+
+
+def register_preset(
+    name: str,
+    builder: Callable[..., Teacher],
+    config: Callable[..., Any],
+    base: Mapping[str, Any] | None = None,
+    default_checkpoint: str | None = None,
+    doc: str = "",
+) -> TeacherFactory:
+    """Register the usual preset: ``builder(name, config(**base, **overrides), checkpoint, targets, seed)``.
+
+    ``checkpoint=None`` takes ``default_checkpoint``; ``pretrained=False`` keeps seeded random weights.
+    """
+
+    def factory(
+        checkpoint: str | os.PathLike[str] | None = None,
+        *,
+        targets: Any = None,
+        pretrained: bool = True,
+        seed: int = 0,
+        **overrides: Any,
+    ) -> Teacher:
+        if checkpoint is None and pretrained:
+            checkpoint = default_checkpoint
+        return builder(name, config(**{**(base or {}), **overrides}), checkpoint, targets, seed)
+
+    factory.__doc__ = doc
+    return register_teacher(name)(factory)
 
 
 def available() -> list[str]:

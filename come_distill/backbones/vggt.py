@@ -19,7 +19,7 @@ from .checkpoint import CheckpointInfo, build_network
 from .dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
 from .dpt import DPTHead
 from .layers import Block, RotaryPositionEmbedding2D, patch_positions
-from .registry import register_teacher
+from .registry import register_preset
 from .teacher import Teacher
 
 __all__ = ["HEADS", "VGGT", "VGGT_1B_CHECKPOINT", "VGGT_TINY", "Aggregator", "VGGTConfig", "VGGTOutput", "VGGTTeacher"]
@@ -373,28 +373,8 @@ def build_vggt_teacher(
     return VGGTTeacher(model, name=name, checkpoint=info)
 
 
-@register_teacher("vggt")
-def vggt(
-    checkpoint: str | os.PathLike[str] | None = None,
-    *,
-    targets: Sequence[str] | None = None,
-    pretrained: bool = True,
-    seed: int = 0,
-    **overrides: Any,
-) -> VGGTTeacher:
-    """VGGT-1B. ``checkpoint=None`` loads :data:`VGGT_1B_CHECKPOINT` (``pretrained=False``: seeded random weights)."""
-    if checkpoint is None and pretrained:
-        checkpoint = VGGT_1B_CHECKPOINT
-    return build_vggt_teacher("vggt", VGGTConfig(**overrides), checkpoint, targets, seed)
-
-
-@register_teacher("vggt-tiny")
-def vggt_tiny(
-    checkpoint: str | os.PathLike[str] | None = None,
-    *,
-    targets: Sequence[str] | None = None,
-    seed: int = 0,
-    **overrides: Any,
-) -> VGGTTeacher:
-    """Tiny VGGT (:data:`VGGT_TINY`) for tests and the quick start; seeded random weights unless ``checkpoint``."""
-    return build_vggt_teacher("vggt-tiny", VGGTConfig(**{**VGGT_TINY, **overrides}), checkpoint, targets, seed)
+register_preset(
+    "vggt", build_vggt_teacher, VGGTConfig, default_checkpoint=VGGT_1B_CHECKPOINT,
+    doc="VGGT-1B. ``checkpoint=None`` loads :data:`VGGT_1B_CHECKPOINT` (``pretrained=False``: seeded random weights).",
+)
+register_preset("vggt-tiny", build_vggt_teacher, VGGTConfig, VGGT_TINY, doc="Tiny VGGT (:data:`VGGT_TINY`) for tests; seeded random weights unless ``checkpoint``.")
