@@ -6,6 +6,7 @@ import math
 import zlib
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -37,3 +38,10 @@ def reference_tensor(name: str, shape) -> torch.Tensor:
 def reference_state_dict(module: torch.nn.Module, prefix: str = "") -> dict[str, torch.Tensor]:
     """Deterministic weights for every parameter of `module` (names prefixed as in the reference)."""
     return {name: reference_tensor(prefix + name, p.shape) for name, p in module.named_parameters()}
+
+
+def relative_error(actual: torch.Tensor, expected: np.ndarray) -> float:
+    """max |actual - expected| / max |expected|: the golden files' error measure."""
+    reference = torch.from_numpy(expected)
+    assert actual.shape == reference.shape
+    return ((actual - reference).abs().max() / reference.abs().max()).item()

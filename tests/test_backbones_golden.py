@@ -8,17 +8,11 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from reference import reference_file, reference_state_dict
+from reference import reference_file, reference_state_dict, relative_error
 
 from come_distill.backbones.vggt import HEADS, VGGT, VGGTConfig
 
 TOLERANCE = 1e-4
-
-
-def relative_error(actual: torch.Tensor, expected: np.ndarray) -> float:
-    reference = torch.from_numpy(expected)
-    assert actual.shape == reference.shape
-    return ((actual - reference).abs().max() / reference.abs().max()).item()
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from reference import reference_file, reference_state_dict
+from reference import reference_file, reference_state_dict, relative_error
 from safetensors.torch import save_file
 
 from come_distill.backbones import CheckpointError, GenericTeacher, Pi3, Pi3Config, Teacher, build
@@ -16,12 +16,6 @@ from come_distill.backbones.pi3 import PI3_CHECKPOINT, UNBUILT_PREFIXES
 
 TOLERANCE = 1e-4
 B, S, H, W = 1, 3, 112, 140  # an 8 x 10 patch grid
-
-
-def relative_error(actual: torch.Tensor, expected: np.ndarray) -> float:
-    reference = torch.from_numpy(expected)
-    assert actual.shape == reference.shape
-    return ((actual - reference).abs().max() / reference.abs().max()).item()
 
 
 @pytest.fixture(scope="module")
