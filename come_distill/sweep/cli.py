@@ -117,7 +117,8 @@ def _run(argv: list[str]) -> int:
     p = argparse.ArgumentParser(
         prog="come-sweep",
         allow_abbrev=False,
-        description="Run an ablation grid of come-train runs.",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Any other option (e.g. --trainer.max_steps 100) is passed to every run.",
     )
     p.add_argument("--sweep", type=Path, help="sweep YAML (config, grid, seeds, overrides, eval_grid, ratios, out)")
