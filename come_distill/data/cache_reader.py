@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import io
 import itertools
 import json
 import random
+import tarfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,7 +14,6 @@ from typing import Any, Iterator
 import h5py
 import numpy as np
 import torch
-import webdataset as wds
 from torch.utils.data import IterableDataset, get_worker_info
 
 from .cache_format import (
@@ -135,8 +134,26 @@ class Cache:
         return bad
 
 
-def _decode_npy(data: bytes) -> np.ndarray:
-    return np.load(io.BytesIO(data), allow_pickle=False)
+def _tar_samples(path: Path, wanted: dict[str, str]) -> Iterator[dict[str, Any]]:
+    """Samples of a webdataset tar (consecutive members `{key}.{field}.{ext}`) with the `wanted` member suffixes.
+
+    Each wanted `.npy` is read straight from the file into its array (one copy): webdataset's streaming
+    reader joins 10 kB blocks, several times slower for arrays of tens of megabytes.
+    """
+    sample: dict[str, Any] = {}
+    with open(path, "rb") as raw, tarfile.open(fileobj=raw, mode="r:") as tar:
+        for member in tar:
+            key, suffix = member.name.split(".", 1)
+            if sample and sample["__key__"] != key:
+                yield sample
+                sample = {}
+            sample["__key__"] = key
+            if suffix in wanted:
+                raw.seek(member.offset_data)
+                npy = suffix.endswith(".npy")
+                sample[wanted[suffix]] = np.load(raw, allow_pickle=False) if npy else raw.read(member.size)
+    if sample:
+        yield sample
 
 
 def read_shard(path: Path, fmt: str, fields: tuple[str, ...]) -> Iterator[dict[str, Any]]:
@@ -154,18 +171,13 @@ def read_shard(path: Path, fmt: str, fields: tuple[str, ...]) -> Iterator[dict[s
                     sample[f] = json.loads(value) if f == "meta" else np.asarray(value)
                 yield sample
         return
-    wanted = {f"{f}.json" if f == "meta" else f"{f}.npy" for f in fields}
-    ds = wds.WebDataset(
-        [str(path)], shardshuffle=False, nodesplitter=None, workersplitter=None, empty_check=False,
-        select_files=lambda name: name.split(".", 1)[-1] in wanted,
-    )
-    for raw in ds:
-        sample = {"__key__": raw["__key__"]}
-        for f in fields:
-            name = f"{f}.json" if f == "meta" else f"{f}.npy"
-            if name not in raw:
-                raise CacheError(f"sample {raw['__key__']} in shard {path} lacks field {name}")
-            sample[f] = json.loads(raw[name]) if f == "meta" else _decode_npy(raw[name])
+    names = {f"{f}.json" if f == "meta" else f"{f}.npy": f for f in fields}
+    for sample in _tar_samples(path, names):
+        missing = [name for name, f in names.items() if f not in sample]
+        if missing:
+            raise CacheError(f"sample {sample['__key__']} in shard {path} lacks field {missing[0]}")
+        if "meta" in sample:
+            sample["meta"] = json.loads(sample["meta"])
         yield sample
 
 

@@ -9,7 +9,7 @@ from typing import Any
 
 import lightning as L
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, default_collate
 
 from .cache_reader import Cache, SegmentStream
 
@@ -17,11 +17,15 @@ __all__ = ["CacheDataModule", "SegmentAugment", "batch_seed", "collate"]
 
 
 def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
-    """Stack segments into a batch: features [B,S,h,w,C], target [B,S,h,w], thumb [B,S,h',w',3]."""
+    """Stack segments into a batch: features [B,S,h,w,C], target [B,S,h,w], thumb [B,S,h',w',3].
+
+    `default_collate` stacks straight into shared memory in a DataLoader worker, saving the copy that
+    sending an ordinary tensor to the main process makes.
+    """
     batch: dict[str, Any] = {"key": [it["key"] for it in items]}
     for name in ("features", "target", "thumb"):
         if name in items[0]:
-            batch[name] = torch.stack([it[name] for it in items])
+            batch[name] = default_collate([it[name] for it in items])
     return batch
 
 
