@@ -1,0 +1,93 @@
+"""Figure 3: training reads its shards about as fast as it would train on tensors already in memory.
+
+One training step = the DataModule's augmentation on the device, the predictor's forward (bf16
+autocast on CUDA), the ranking loss, backward and AdamW. Measured: steps/s with batches from one
+`CacheDataModule.train_dataloader()` (persistent DataLoader workers over `SegmentStream`: shuffled,
+endless, each shard verified when first opened), against the same steps on the same batches held on
+the device (each round replays the batches the shard round trained on, random crops included).
+Caches are written with the real `CacheWriter`; a first round, untimed, starts the workers.
+"""
+
+from __future__ import annotations
+
+import shutil
+import statistics
+import sys
+import tempfile
+from collections.abc import Iterator
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import torch
+from common import Result, interleaved, main, paired_ratio, write_learnable_cache
+
+from come_distill.data.datamodule import CacheDataModule
+from come_distill.training.module import DistillModule
+
+TARGET = 0.90
+
+
+def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def run(quick: bool, device: torch.device) -> list[Result]:
+    # else: configs/vggt.yaml's batches, 8 segments of 32 frames of 37x37 VGGT-1B layer-15 features (720 MB).
+    dim, grid, length, batch, workers, steps, rounds, segments, shard_bytes = (
+        (1024, (12, 12), 8, 2, 1, 8, 7, 40, 8 << 20) if quick else (1024, (37, 37), 32, 8, 4, 16, 5, 48, 256 << 20)
+    )
+    module = DistillModule(in_dim=dim).to(device)
+    optimizer = torch.optim.AdamW(module.parameters(), lr=1e-4)
+    autocast = torch.autocast(device.type, torch.bfloat16, enabled=device.type == "cuda")
+
+    def train_step(batch_: dict[str, Any], data: CacheDataModule) -> None:
+        batch_ = data.augment(dict(batch_))  # augment replaces the dict's tensors: keep the replayed batch whole
+        with autocast:
+            scores = module(batch_["features"])
+        loss = module.loss_fn(scores.float(), batch_["target"].float())
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    def from_shards(stream: Iterator[dict[str, Any]], seen: list[dict[str, Any]], data: CacheDataModule) -> None:
+        for _ in range(steps):
+            seen.append(to_device(next(stream), device))
+            train_step(seen[-1], data)
+
+    def from_memory(seen: list[dict[str, Any]], data: CacheDataModule) -> None:
+        for batch_ in seen:
+            train_step(batch_, data)
+
+    results = []
+    for fmt in ("wds", "h5"):
+        work = Path(tempfile.mkdtemp(prefix=f"bench-train-{fmt}-"))
+        root = write_learnable_cache(work, fmt, {"train": segments}, dim, grid, length, shard_bytes=shard_bytes)
+        data = CacheDataModule(str(root), batch_size=batch, num_workers=workers)
+        stream = iter(data.train_dataloader())
+        times: dict[str, list[float]] = {"shards": [], "memory": []}
+        for index in range(1 + rounds):
+            seen: list[dict[str, Any]] = []  # the shard round's batches, which the memory round replays
+            variants = {"shards": partial(from_shards, stream, seen, data), "memory": partial(from_memory, seen, data)}
+            for name, part in interleaved(variants, rounds=1, device=device, warmup=0).items():
+                if index:  # the first round starts the workers
+                    times[name] += part
+        del stream, seen
+        shutil.rmtree(work)
+        ratio = paired_ratio(times["memory"], times["shards"])  # steps/s from shards / steps/s from memory
+        results.append(
+            Result(
+                f"3. training steps/s from {fmt} shards / from memory",
+                f"{ratio:.3f}",
+                f">= {TARGET:.2f}",
+                ratio >= TARGET,
+                f"batches of {batch} x {length} frames x {grid[0]}x{grid[1]} x C={dim} float16, {workers} worker(s), "
+                f"{segments} segments, {rounds} rounds of {steps} steps; "
+                f"{steps / statistics.median(times['memory']):.2f} steps/s from memory",
+            )
+        )
+    return results
+
+
+if __name__ == "__main__":
+    main(run, __doc__.splitlines()[0], sys.argv[1:])
