@@ -1,4 +1,5 @@
-"""Caches whose targets are a known, learnable function of the features, written with the real writer."""
+"""Small test data: caches whose targets are a learnable function of the features (written with the real
+writer), and small generated TartanAir-layout datasets."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from come_distill.data.cache_writer import CacheWriter
+from come_distill.synthetic import generate_dataset
 
 GRID = (9, 12)
 
@@ -56,3 +58,10 @@ def make_cache(root: Path, fmt: str = "wds", counts=None, dim: int = 16, segment
                 w.write(split, f"{split}env{i % 3}/Easy/P{i:03d}/{0:06d}", f, c, t, {"split": split, "i": i})
         w.close(complete=True)
     return Path(root)
+
+
+def small_tartanair(root: Path, trajectories_per_env: int = 2, frames: int = 8, seed: int = 0) -> Path:
+    """Three generated envs of 96x128 frames in the TartanAir v1 layout (seconds to render)."""
+    generate_dataset(root, envs=("abandonedfactory", "neighborhood", "seasidetown"),
+                     trajectories_per_env=trajectories_per_env, frames=frames, size=(96, 128), seed=seed)
+    return root

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -16,17 +15,14 @@ from come_distill.data.cache_reader import Cache, read_shard
 from come_distill.data.cache_writer import CacheSettingsError
 from come_distill.data.images import SegmentFrames
 from come_distill.data.sources import LayoutError
-from come_distill.synthetic import generate_dataset
+from synthetic_cache import small_tartanair
 
 SIZE = (112, 140)  # 8 x 10 patches
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("tartanair")
-    generate_dataset(root, envs=("abandonedfactory", "neighborhood", "seasidetown"), trajectories_per_env=2,
-                     frames=8, size=(96, 128), seed=0)
-    return root
+    return small_tartanair(tmp_path_factory.mktemp("tartanair"))
 
 
 def config(dataset, out, **kw) -> BuildConfig:
@@ -140,8 +136,7 @@ def test_hdf5_cache_has_the_same_samples(dataset, reference_build, tmp_path):
 
 def test_unreadable_images_are_skipped_and_reported_or_fatal_with_strict(dataset, tmp_path):
     data = tmp_path / "data"
-    generate_dataset(data, envs=("abandonedfactory", "neighborhood", "seasidetown"), trajectories_per_env=1,
-                     frames=8, size=(96, 128), seed=1)
+    small_tartanair(data, trajectories_per_env=1, seed=1)
     frame = sorted((data / "neighborhood").rglob("*_left.png"))[5]
     frame.write_bytes(frame.read_bytes()[:100])  # truncated
     summary = build_cache(config(data, tmp_path / "c", layers=(4,), targets=("depth",)))

@@ -14,7 +14,7 @@ import pytest
 
 from come_distill.cache.builder import BuildConfig, build_cache
 from come_distill.data.cache_reader import Cache, read_shard
-from come_distill.synthetic import generate_dataset
+from synthetic_cache import small_tartanair
 
 FLAGS = ["--model", "vggt-tiny", "--layer", "4", "--image-size", "112x140", "--segment-length", "4",
          "--workers", "0", "--device", "cpu", "--shard-size", "60KB"]
@@ -22,10 +22,7 @@ FLAGS = ["--model", "vggt-tiny", "--layer", "4", "--image-size", "112x140", "--s
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("tartanair")
-    generate_dataset(root, envs=("abandonedfactory", "neighborhood", "seasidetown"), trajectories_per_env=2,
-                     frames=8, size=(96, 128), seed=3)
-    return root
+    return small_tartanair(tmp_path_factory.mktemp("tartanair"), seed=3)
 
 
 def samples(root) -> dict[str, bytes]:

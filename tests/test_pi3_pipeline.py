@@ -11,9 +11,9 @@ from come_distill.data.cache_format import read_manifest
 from come_distill.data.cache_reader import Cache, read_shard
 from come_distill.data.datamodule import CacheDataModule
 from come_distill.data.images import SegmentFrames
-from come_distill.synthetic import generate_dataset
 from come_distill.training.cli import DistillCLI
 from come_distill.training.module import DistillModule
+from synthetic_cache import small_tartanair
 
 SIZE = (112, 140)  # 8 x 10 patches
 TARGETS = ("depth", "point", "min")
@@ -21,16 +21,7 @@ TARGETS = ("depth", "point", "min")
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("tartanair")
-    generate_dataset(
-        root,
-        envs=("abandonedfactory", "neighborhood", "seasidetown"),
-        trajectories_per_env=1,
-        frames=8,
-        size=(96, 128),
-        seed=0,
-    )
-    return root
+    return small_tartanair(tmp_path_factory.mktemp("tartanair"), trajectories_per_env=1)
 
 
 def config(dataset, out, fmt: str) -> BuildConfig:
