@@ -16,7 +16,6 @@ from come_distill.synthetic import (
     camera_path,
     generate_dataset,
     make_scene,
-    render,
     rotation_matrix,
 )
 
