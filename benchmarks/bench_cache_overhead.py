@@ -24,7 +24,7 @@ from come_distill.backbones import build
 from come_distill.cache import builder
 from come_distill.cache.builder import BuildConfig, build_cache, plan_segments
 from come_distill.data.cache_format import SPLITS
-from come_distill.data.images import SegmentFrames
+from come_distill.data.images import SegmentFrames, to_unit_float
 from come_distill.synthetic import generate_dataset
 
 TARGET = 1.10
@@ -34,7 +34,7 @@ def run(quick: bool, device: torch.device) -> list[Result]:
     # quick: vggt-tiny at the quick start's 8x224x224 on half-size TartanAir frames; else VGGT-1B (random
     # weights) on full-size ones, with enough segments that filling the pipeline is a small part of the run.
     name, frames, source, side, length, workers = (
-        ("vggt-tiny", 16, (240, 320), 224, 8, 1) if quick else ("vggt", 64, (480, 640), 518, 32, 8)
+        ("vggt-tiny", 32, (240, 320), 224, 8, 1) if quick else ("vggt", 64, (480, 640), 518, 32, 8)
     )
     work = Path(tempfile.mkdtemp(prefix="bench-cache-"))
     generate_dataset(work / "data", trajectories_per_env=2, frames=frames, size=source)
@@ -58,7 +58,7 @@ def run(quick: bool, device: torch.device) -> list[Result]:
     teacher = build(name, targets=list(cfg.targets), pretrained=False).to(device)
     segments = [seg for split in SPLITS for seg in plan_segments(cfg)[1][split]]
     decoded = SegmentFrames(segments, (side, side), teacher.patch_size)
-    batches = [decoded[i]["images"][None].to(device) for i in range(len(decoded))]
+    batches = [to_unit_float(decoded[i]["images"][None].to(device)) for i in range(len(decoded))]
 
     def bare_teacher() -> None:
         for images in batches:

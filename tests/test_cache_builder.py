@@ -13,7 +13,7 @@ from come_distill.cache.cli import main as come_cache
 from come_distill.data.cache_format import read_manifest
 from come_distill.data.cache_reader import Cache, read_shard
 from come_distill.data.cache_writer import CacheSettingsError
-from come_distill.data.images import SegmentFrames
+from come_distill.data.images import SegmentFrames, to_unit_float
 from come_distill.data.sources import LayoutError
 from synthetic_cache import small_tartanair
 
@@ -64,7 +64,7 @@ def test_cache_holds_the_teachers_features_and_pooled_confidence(dataset, refere
 
     _, segments = plan_segments(config(dataset, out))
     seg = segments["val"][0]
-    images = SegmentFrames([seg], SIZE, 14)[0]["images"][None]
+    images = to_unit_float(SegmentFrames([seg], SIZE, 14)[0]["images"][None])
     teacher = build("vggt-tiny", targets=["depth", "point"])
     ref = teacher(images, layers=[2, 4], targets=["depth", "point"])
     got = samples[seg.key]

@@ -18,6 +18,7 @@ from come_distill.data.images import (
     load_rgb,
     preprocess,
     thumbnail,
+    to_unit_float,
 )
 from come_distill.data.sources import Segment
 
@@ -119,7 +120,8 @@ def test_segment_frames_item_with_mixed_sizes(tmp_path):
     paths = [_png(tmp_path / "a.png", _noise(48, 64)), _png(tmp_path / "b.png", _noise(30, 30, 1))]
     item = SegmentFrames([_segment(paths)], (28, 42), 14)[0]
     assert item["key"] == "env/Easy/P000/000000"
-    assert item["images"].shape == (2, 3, 28, 42) and item["images"].dtype == torch.float32
+    assert item["images"].shape == (2, 3, 28, 42) and item["images"].dtype == torch.uint8  # converted on the device
+    assert torch.equal(to_unit_float(item["images"][0]), preprocess(_noise(48, 64), (28, 42), 14))
     assert item["thumbs"].shape == (2, 8, 12, 3) and item["thumbs"].dtype == torch.uint8
     assert item["meta"] == {"frames": [str(p) for p in paths], "indices": [0, 1], "source_sizes": [[48, 64], [30, 30]]}
 

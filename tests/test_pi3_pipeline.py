@@ -10,7 +10,7 @@ from come_distill.cache.builder import BuildConfig, build_cache, plan_segments, 
 from come_distill.data.cache_format import read_manifest
 from come_distill.data.cache_reader import Cache, read_shard
 from come_distill.data.datamodule import CacheDataModule
-from come_distill.data.images import SegmentFrames
+from come_distill.data.images import SegmentFrames, to_unit_float
 from come_distill.training.cli import DistillCLI
 from come_distill.training.module import DistillModule
 from synthetic_cache import small_tartanair
@@ -72,7 +72,7 @@ def test_cache_holds_pi3_features_and_its_pooled_confidence(dataset, caches):
 
     _, segments = plan_segments(config(dataset, caches / "wds", "wds"))
     segment = segments["val"][0]
-    images = SegmentFrames([segment], SIZE, 14)[0]["images"][None]
+    images = to_unit_float(SegmentFrames([segment], SIZE, 14)[0]["images"][None])
     reference = build("pi3-tiny")(images, layers=[4], targets=["depth"])
     got = wds[segment.key]
     np.testing.assert_allclose(got["l4"], reference.features[4][0].numpy(), rtol=2e-3, atol=2e-3)

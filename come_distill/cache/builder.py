@@ -19,7 +19,7 @@ from .. import __version__
 from ..backbones import Teacher, build
 from ..data.cache_format import SPLITS
 from ..data.cache_writer import CacheWriter
-from ..data.images import SegmentFrames, collate_segments
+from ..data.images import SegmentFrames, collate_segments, to_unit_float
 from ..data.sources import (
     Segment,
     cap_segments,
@@ -220,7 +220,7 @@ def build_cache(
             done += len(batch["errors"])
             if batch["images"] is None:
                 continue
-            images = batch["images"].to(device, non_blocking=True)
+            images = to_unit_float(batch["images"].to(device, non_blocking=True))
             out = teacher(images, layers=list(cfg.layers), targets=list(cfg.targets))
             dtype = torch.float32 if cfg.feature_dtype == "float32" else torch.float16  # the writer makes int8
             features = {layer: f.to(dtype).cpu().numpy() for layer, f in out.features.items()}

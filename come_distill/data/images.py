@@ -70,16 +70,21 @@ def _cover_crop(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return np.array(img[top : top + height, left : left + width])  # a writable, contiguous copy
 
 
-def _to_tensor(img: np.ndarray) -> torch.Tensor:
-    """uint8 ``[H, W, 3]`` to float32 ``[3, H, W]`` in [0, 1]."""
-    return torch.from_numpy(img).permute(2, 0, 1).contiguous().to(torch.float32).div_(255)
+def _to_chw(img: np.ndarray) -> torch.Tensor:
+    """uint8 ``[H, W, 3]`` to uint8 ``[3, H, W]``."""
+    return torch.from_numpy(img).permute(2, 0, 1).contiguous()
+
+
+def to_unit_float(images: torch.Tensor) -> torch.Tensor:
+    """uint8 images (any shape, any device) as float32 in [0, 1], the teachers' input."""
+    return images.to(torch.float32).div_(255)
 
 
 def preprocess(img: np.ndarray, size: tuple[int, int] = (518, 518), patch_size: int = 14) -> torch.Tensor:
     """Model input from a uint8 frame: cover-resize, centre-crop to ``size`` (H, W), float32 ``[3, H, W]`` in [0, 1]."""
     _check_rgb(img)
     _check_size(size, patch_size)
-    return _to_tensor(_cover_crop(img, size))
+    return to_unit_float(_to_chw(_cover_crop(img, size)))
 
 
 def default_thumb_size(
@@ -100,7 +105,7 @@ def thumbnail(img: np.ndarray, size: tuple[int, int] = default_thumb_size()) -> 
 class SegmentFrames(Dataset[dict[str, Any]]):
     """Decoded, preprocessed frames of each segment, for the cache builder's DataLoader workers.
 
-    An item is ``{"key", "images": float32 [S,3,H,W], "thumbs": uint8 [S,h,w,3],
+    An item is ``{"key", "images": uint8 [S,3,H,W], "thumbs": uint8 [S,h,w,3],
     "meta": {"frames", "indices", "source_sizes"}}``, or ``{"key", "error"}`` when a
     frame cannot be read (the error names the file), so the caller can skip and
     report the segment. Frames of different source sizes are each resized and
@@ -132,7 +137,7 @@ class SegmentFrames(Dataset[dict[str, Any]]):
             except ImageError as e:
                 return {"key": segment.key, "error": str(e)}
             crop = _cover_crop(rgb, self.size)
-            images.append(_to_tensor(crop))
+            images.append(_to_chw(crop))
             thumbs.append(_cover_crop(crop, self.thumb_size))
             source_sizes.append([rgb.shape[0], rgb.shape[1]])
         return {
