@@ -1,10 +1,10 @@
 """Figure 3: training reads its shards about as fast as it would train on tensors already in memory.
 
-One training step = the DataModule's augmentation on the device, the predictor's forward (bf16
-autocast on CUDA), the ranking loss, backward and AdamW. Measured: steps/s with batches from one
-`CacheDataModule.train_dataloader()` (persistent DataLoader workers over `SegmentStream`: shuffled,
-endless, each shard verified when first opened), against the same steps on the same batches held on
-the device (each round replays the batches the shard round trained on, random crops included).
+One training step = the predictor's forward (bf16 autocast on CUDA), the ranking loss, backward and
+AdamW. Measured: steps/s with batches from one `CacheDataModule.train_dataloader()` (persistent
+DataLoader workers over `SegmentStream`: shuffled, endless, each shard verified when first opened,
+the augmentation's windows and frame orders applied as the workers stack the batch), against the same
+steps on the same batches held on the device (each round replays the batches the shard round trained on).
 Caches are written with the real `CacheWriter`; a first round, untimed, starts the workers.
 """
 
@@ -41,8 +41,7 @@ def run(quick: bool, device: torch.device) -> list[Result]:
     optimizer = torch.optim.AdamW(module.parameters(), lr=1e-4)
     autocast = torch.autocast(device.type, torch.bfloat16, enabled=device.type == "cuda")
 
-    def train_step(batch_: dict[str, Any], data: CacheDataModule) -> None:
-        batch_ = data.augment(dict(batch_))  # augment replaces the dict's tensors: keep the replayed batch whole
+    def train_step(batch_: dict[str, Any]) -> None:
         with autocast:
             scores = module(batch_["features"])
         loss = module.loss_fn(scores.float(), batch_["target"].float())
@@ -50,14 +49,14 @@ def run(quick: bool, device: torch.device) -> list[Result]:
         loss.backward()
         optimizer.step()
 
-    def from_shards(stream: Iterator[dict[str, Any]], seen: list[dict[str, Any]], data: CacheDataModule) -> None:
+    def from_shards(stream: Iterator[dict[str, Any]], seen: list[dict[str, Any]]) -> None:
         for _ in range(steps):
             seen.append(to_device(next(stream), device))
-            train_step(seen[-1], data)
+            train_step(seen[-1])
 
-    def from_memory(seen: list[dict[str, Any]], data: CacheDataModule) -> None:
+    def from_memory(seen: list[dict[str, Any]]) -> None:
         for batch_ in seen:
-            train_step(batch_, data)
+            train_step(batch_)
 
     results = []
     for fmt in ("wds", "h5"):
@@ -68,7 +67,7 @@ def run(quick: bool, device: torch.device) -> list[Result]:
         times: dict[str, list[float]] = {"shards": [], "memory": []}
         for index in range(1 + rounds):
             seen: list[dict[str, Any]] = []  # the shard round's batches, which the memory round replays
-            variants = {"shards": partial(from_shards, stream, seen, data), "memory": partial(from_memory, seen, data)}
+            variants = {"shards": partial(from_shards, stream, seen), "memory": partial(from_memory, seen)}
             for name, part in interleaved(variants, rounds=1, device=device, warmup=0).items():
                 if index:  # the first round starts the workers
                     times[name] += part

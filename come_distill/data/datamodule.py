@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -16,16 +17,23 @@ from .cache_reader import Cache, SegmentStream
 __all__ = ["CacheDataModule", "SegmentAugment", "batch_seed", "collate"]
 
 
-def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
+def collate(items: list[dict[str, Any]], augment: SegmentAugment | None = None) -> dict[str, Any]:
     """Stack segments into a batch: features [B,S,h,w,C], target [B,S,h,w], thumb [B,S,h',w',3].
 
+    With `augment`, only the frames it keeps are stacked, so a random window of a segment costs its
+    own bytes and not the whole segment's through the pinned copy and the host-to-device transfer.
     `default_collate` stacks straight into shared memory in a DataLoader worker, saving the copy that
     sending an ordinary tensor to the main process makes.
     """
-    batch: dict[str, Any] = {"key": [it["key"] for it in items]}
+    keys = [it["key"] for it in items]
+    frames = augment.frames(keys, len(items[0]["target"])) if augment is not None else None
+    batch: dict[str, Any] = {"key": keys}
     for name in ("features", "target", "thumb"):
         if name in items[0]:
-            batch[name] = default_collate([it[name] for it in items])
+            tensors = [it[name] for it in items]
+            if frames is not None:
+                tensors = [t[index] for t, index in zip(tensors, frames, strict=True)]
+            batch[name] = default_collate(tensors)
     return batch
 
 
@@ -36,7 +44,7 @@ def batch_seed(keys: list[str], salt: int) -> int:
 
 @dataclass
 class SegmentAugment:
-    """The reference training augmentation, applied to a whole batch (on its device).
+    """The reference training augmentation: which frames of each segment of a batch are kept, in which order.
 
     `crop`: keep a random contiguous window of `min_frames`..S frames (one length for the batch, so it
     stacks); `permute`: shuffle the frame order of each segment independently. Draws come from a
@@ -48,21 +56,17 @@ class SegmentAugment:
     min_frames: int = 2
     seed: int = 0
 
-    def __call__(self, batch: dict[str, Any]) -> dict[str, Any]:
-        gen = torch.Generator().manual_seed(batch_seed(batch["key"], self.seed))
-        b, s = batch["target"].shape[:2]
-        if self.crop and s > self.min_frames:
-            length = int(torch.randint(self.min_frames, s + 1, (), generator=gen))
-            start = int(torch.randint(0, s - length + 1, (), generator=gen))
-            batch["features"] = batch["features"][:, start : start + length]
-            batch["target"] = batch["target"][:, start : start + length]
-            s = length
-        if self.permute and s > 1:
-            order = torch.argsort(torch.rand(b, s, generator=gen), dim=1).to(batch["target"].device)
-            rows = torch.arange(b, device=order.device)[:, None]
-            batch["features"] = batch["features"][rows, order]
-            batch["target"] = batch["target"][rows, order]
-        return batch
+    def frames(self, keys: list[str], length: int) -> torch.Tensor:
+        """Frame indices [B, S'] each of the batch's segments of `length` frames keeps, in their new order."""
+        gen = torch.Generator().manual_seed(batch_seed(keys, self.seed))
+        start = 0
+        if self.crop and length > self.min_frames:
+            window = int(torch.randint(self.min_frames, length + 1, (), generator=gen))
+            start = int(torch.randint(0, length - window + 1, (), generator=gen))
+            length = window
+        if self.permute and length > 1:
+            return start + torch.argsort(torch.rand(len(keys), length, generator=gen), dim=1)
+        return torch.arange(start, start + length).expand(len(keys), length)
 
 
 class CacheDataModule(L.LightningDataModule):
@@ -142,19 +146,14 @@ class CacheDataModule(L.LightningDataModule):
         )
 
     def _loader(self, split: str, train: bool) -> DataLoader:
+        """Training batches are augmented in the workers, as they are stacked."""
         hp = self.hparams
         workers = hp.num_workers
         return DataLoader(
             self._stream(split, train), batch_size=hp.batch_size, num_workers=workers,
-            collate_fn=collate, persistent_workers=train and workers > 0,
-            pin_memory=torch.cuda.is_available(),
+            collate_fn=partial(collate, augment=self.augment if train else None),
+            persistent_workers=train and workers > 0, pin_memory=torch.cuda.is_available(),
         )
-
-    def on_after_batch_transfer(self, batch: dict[str, Any], dataloader_idx: int) -> dict[str, Any]:
-        """Augment training batches on their device."""
-        if self.trainer is not None and self.trainer.training:
-            return self.augment(batch)
-        return batch
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", train=True)

@@ -1,0 +1,63 @@
+"""The training augmentation: windows and frame orders drawn per batch, applied as the workers stack it."""
+
+from __future__ import annotations
+
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from come_distill.data.datamodule import CacheDataModule, SegmentAugment, collate
+from synthetic_cache import make_cache
+
+
+def _items(batch: int, length: int) -> list[dict]:
+    """Segments whose features and target carry each frame's index, so the kept frames can be read back."""
+    frames = torch.arange(length, dtype=torch.float32)
+    return [
+        {
+            "key": f"env/Easy/P{b:03d}/000000",
+            "features": (frames[:, None, None, None] + 100 * b).expand(length, 2, 3, 4).clone(),
+            "target": (frames[:, None, None] + 100 * b).expand(length, 2, 3).clone(),
+        }
+        for b in range(batch)
+    ]
+
+
+@settings(max_examples=60, deadline=None)
+@given(batch=st.integers(1, 4), length=st.integers(1, 12), min_frames=st.integers(1, 4),
+       crop=st.booleans(), permute=st.booleans(), seed=st.integers(0, 2**32 - 1))
+def test_each_segment_keeps_a_window_of_its_frames_in_a_drawn_order(batch, length, min_frames, crop, permute, seed):
+    augment = SegmentAugment(crop, permute, min_frames, seed)
+    out = collate(_items(batch, length), augment)
+    kept = out["target"][:, :, 0, 0] - 100 * torch.arange(batch)[:, None]
+    assert torch.equal(out["features"][..., 0, 0, 0], out["target"][:, :, 0, 0])
+    window = kept.shape[1]
+    assert (min(min_frames, length) <= window <= length) if crop else window == length
+    for row in kept.long():
+        ordered = row.sort().values
+        assert torch.equal(ordered, torch.arange(int(ordered[0]), int(ordered[0]) + window))  # contiguous, no repeats
+        assert permute or torch.equal(row, ordered)
+    assert torch.equal(kept.long(), augment.frames(out["key"], length))  # what was drawn is what was stacked
+
+
+def test_draws_depend_on_the_keys_and_seed_only():
+    augment = SegmentAugment(seed=3)
+    keys = [f"k{i}" for i in range(4)]
+    assert torch.equal(augment.frames(keys, 32), SegmentAugment(seed=3).frames(keys, 32))
+    assert not torch.equal(augment.frames(keys, 32), SegmentAugment(seed=4).frames(keys, 32))
+    assert not torch.equal(augment.frames(keys, 32), augment.frames(keys[::-1], 32))
+    rows = augment.frames(keys, 32)
+    assert len({tuple(r.tolist()) for r in rows}) == 4  # each segment has its own order
+    windows = {augment.frames([f"batch{b}"], 32).shape[1] for b in range(200)}
+    assert min(windows) == 2 and max(windows) == 32 and len(windows) > 20  # lengths min_frames..S
+
+
+def test_only_training_batches_are_augmented(tmp_path):
+    data = CacheDataModule(str(make_cache(tmp_path / "cache", counts={"train": 4, "val": 4}, segment_length=6)),
+                           batch_size=2, num_workers=0, min_frames=2)
+    train = next(iter(data.train_dataloader()))
+    val = next(iter(data.val_dataloader()))
+    assert val["features"].shape[1] == 6
+    assert 2 <= train["features"].shape[1] <= 6 and train["target"].shape[:2] == train["features"].shape[:2]
+    expected = data.augment.frames(train["key"], 6)
+    assert train["features"].shape[1] == expected.shape[1]
