@@ -3,8 +3,11 @@
 Bytes per frame of whole cache directories (shards and manifest) written by `CacheWriter`, against the
 raw bytes of the tensors they hold (features, pooled confidence, thumbnails), for both shard formats.
 Then the same segments as `feature_dtype: int8` (per-token absmax scales): their size, and what they do
-to the held-out IoU@0.5 of a predictor trained through `come-train` (DistillCLI) on each copy of one
-learnable cache, same seed and steps, evaluated on the test split of its own copy.
+to the held-out IoU@0.5 of a predictor trained through `come-train` (DistillCLI) on each copy, same seed
+and steps, evaluated on the test split of its own copy. Twice: on a learnable synthetic cache, and on
+real teacher features, `come-cache` (`build_cache`) runs of the trained `vggt-tiny-synthetic` teacher
+over generated TartanAir-layout scenes, once per feature dtype; for these also the float16-trained
+predictor scored on the int8 test features (the quantisation alone, without retraining).
 """
 
 from __future__ import annotations
@@ -19,11 +22,13 @@ from pathlib import Path
 import torch
 from common import Result, main, write_learnable_cache
 
+from come_distill.cache.builder import BuildConfig, build_cache
 from come_distill.data.cache_format import FORMATS
 from come_distill.data.cache_reader import Cache, SegmentStream
 from come_distill.data.datamodule import CacheDataModule
 from come_distill.evaluate import evaluate_scorer
 from come_distill.training.cli import DistillCLI
+from come_distill.synthetic import generate_dataset
 from come_distill.training.module import DistillModule
 
 OVERHEAD_TARGET, IOU_TOLERANCE = 1.02, 0.01
@@ -47,8 +52,8 @@ def relative_error(exact: Path, quantized: Path) -> float:
     return float((dequantized - reference).pow(2).mean().sqrt() / reference.pow(2).mean().sqrt())
 
 
-def trained_iou(root: Path, steps: int, device: torch.device, work: Path) -> float:
-    """Held-out IoU@0.5 of a predictor trained with `come-train fit` on the cache at `root`."""
+def train(root: Path, steps: int, device: torch.device, work: Path) -> DistillModule:
+    """The best checkpoint of `come-train fit` on the cache at `root`, in eval mode on the CPU."""
     args = ["fit", "--data.cache_dir", str(root), "--trainer.default_root_dir", str(work), *FIT.split()]
     args += ["--trainer.accelerator", device.type, "--trainer.max_steps", str(steps)]
     args += ["--trainer.val_check_interval", str(steps // 2)]
@@ -56,11 +61,27 @@ def trained_iou(root: Path, steps: int, device: torch.device, work: Path) -> flo
         warnings.simplefilter("ignore")
         run = DistillCLI(DistillModule, CacheDataModule, args=args)
     module = DistillModule.load_from_checkpoint(run.trainer.checkpoint_callback.best_model_path, map_location="cpu")
-    module.eval()
+    return module.eval()
+
+
+def held_out_iou(module: DistillModule, root: Path) -> float:
+    """IoU@0.5 of `module`'s merge masks against the teacher's on the test split of the cache at `root`."""
     cache = Cache(root)
     with torch.no_grad():
         scores = evaluate_scorer(cache, "test", cache.layers[0], "depth", lambda features, target: module(features))
     return scores["iou@0.5"]
+
+
+def teacher_caches(work: Path, quick: bool, device: torch.device) -> dict[str, Path]:
+    """`build_cache` of the trained vggt-tiny-synthetic teacher (layer 4, depth) per feature dtype, same scenes."""
+    trajectories, frames = (3, 24) if quick else (6, 48)
+    generate_dataset(work / "scenes", trajectories_per_env=trajectories, frames=frames, size=(240, 320))
+    roots = {}
+    for dtype in ("float16", "int8"):
+        roots[dtype] = work / f"teacher-{dtype}"
+        build_cache(BuildConfig(data=work / "scenes", out=roots[dtype], model="vggt-tiny-synthetic", layers=(4,),
+                                segment_length=8, feature_dtype=dtype, split=(0.6, 0.1, 0.3), device=str(device)))
+    return roots
 
 
 def run(quick: bool, device: torch.device) -> list[Result]:
@@ -84,15 +105,17 @@ def run(quick: bool, device: torch.device) -> list[Result]:
     steps, counts, train_dim = (
         (100, {"train": 48, "val": 12, "test": 48}, 64) if quick else (300, {"train": 96, "val": 24, "test": 96}, 1024)
     )
-    iou = {
-        dtype: trained_iou(
-            write_learnable_cache(work / f"learn-{dtype}", "wds", counts, train_dim, (9, 12), 4, feature_dtype=dtype),
-            steps,
-            device,
-            work / f"run-{dtype}",
-        )
-        for dtype in ("float16", "int8")
-    }
+    iou = {}
+    for dtype in ("float16", "int8"):
+        root = write_learnable_cache(work / f"learn-{dtype}", "wds", counts, train_dim, (9, 12), 4, feature_dtype=dtype)
+        iou[dtype] = held_out_iou(train(root, steps, device, work / f"run-{dtype}"), root)
+
+    real = teacher_caches(work, quick, device)
+    real_error = relative_error(real["float16"], real["int8"])
+    trained = {dtype: train(root, steps, device, work / f"run-teacher-{dtype}") for dtype, root in real.items()}
+    real_iou = {dtype: held_out_iou(trained[dtype], root) for dtype, root in real.items()}
+    crossed = held_out_iou(trained["float16"], real["int8"])
+    tests, real_dim = Cache(real["float16"]).num_samples("test"), Cache(real["float16"]).feature_dim
     shutil.rmtree(work)
     return [
         Result(
@@ -117,6 +140,16 @@ def run(quick: bool, device: torch.device) -> list[Result]:
                 f"{fmt} {sizes[fmt, 'int8'] / sizes[fmt, 'float16']:.3f} (overhead {overheads[fmt, 'int8']:.4f})"
                 for fmt in FORMATS
             ),
+        ),
+        Result(
+            "5. int8 features of a trained teacher: held-out IoU@0.5 change vs float16",
+            f"{real_iou['int8'] - real_iou['float16']:+.4f}",
+            f"within +-{IOU_TOLERANCE}",
+            abs(real_iou["int8"] - real_iou["float16"]) <= IOU_TOLERANCE,
+            f"vggt-tiny-synthetic layer 4 (C={real_dim}) on generated scenes, {tests} test "
+            f"segments of 8x224x224: IoU@0.5 float16 {real_iou['float16']:.4f}, int8 {real_iou['int8']:.4f} "
+            f"({steps} steps each); the float16-trained predictor on int8 test features {crossed:.4f} "
+            f"({crossed - real_iou['float16']:+.4f}); int8 relative RMS error {100 * real_error:.2f}%",
         ),
     ]
 

@@ -32,6 +32,7 @@ __all__ = [
     "Result",
     "arguments",
     "count_flops",
+    "cpu_times",
     "interleaved",
     "machine",
     "main",
@@ -71,8 +72,20 @@ def setup(args: argparse.Namespace) -> torch.device:
     return resolve_device(args.device)
 
 
-def machine(device: torch.device) -> dict[str, str]:
-    """CPU model and cores, GPU name, torch version and threads: what a figure was measured on."""
+def cpu_times() -> list[int] | None:
+    """The machine's CPU time counters (/proc/stat: user, nice, system, idle, iowait, irq, softirq, steal), or None."""
+    stat = Path("/proc/stat")
+    if not stat.is_file():
+        return None
+    return [int(x) for x in stat.read_text().split("\n", 1)[0].split()[1:9]]
+
+
+def machine(device: torch.device, since: list[int] | None = None) -> dict[str, str]:
+    """CPU model and cores, GPU name, torch version and threads: what a figure was measured on.
+
+    With `since` (`cpu_times()` at the start), also the share of CPU time a virtual machine's host
+    stole during the run: timings taken under heavy steal are noisy.
+    """
     cpu = platform.processor() or platform.machine()
     cpuinfo = Path("/proc/cpuinfo")
     if cpuinfo.is_file():
@@ -82,12 +95,13 @@ def machine(device: torch.device) -> dict[str, str]:
         cpu = names[0] if names else cpu
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else "none"
-    return {
-        "cpu": f"{cpu} ({cores} cores)",
-        "gpu": gpu,
-        "torch": torch.__version__,
-        "threads": str(torch.get_num_threads()),
-    }
+    info = {"cpu": f"{cpu} ({cores} cores)", "gpu": gpu, "torch": torch.__version__, "threads": str(torch.get_num_threads())}
+    now = cpu_times()
+    if since is not None and now is not None:
+        spent = [b - a for a, b in zip(since, now, strict=True)]
+        busy = sum(spent) - spent[3] - spent[4]
+        info["steal"] = f"{100 * spent[7] / busy:.0f}%" if busy > 0 else "0%"
+    return info
 
 
 def sync(device: torch.device) -> None:
@@ -197,7 +211,8 @@ def markdown_table(results: Sequence[Result], info: Mapping[str, str]) -> str:
     for r in results:
         lines.append(f"| {r.figure} | {r.measured} | {r.target} | {'pass' if r.passed else 'MISS'} | {r.details} |")
     lines.append("")
-    lines.append(f"Machine: CPU {info['cpu']}; GPU {info['gpu']}; torch {info['torch']}; {info['threads']} threads.")
+    steal = f"; CPU time stolen by the VM host during the run: {info['steal']} of busy time" if "steal" in info else ""
+    lines.append(f"Machine: CPU {info['cpu']}; GPU {info['gpu']}; torch {info['torch']}; {info['threads']} threads{steal}.")
     return "\n".join(lines)
 
 
@@ -207,4 +222,5 @@ def main(
     """Entry point of one benchmark script: parse the flags, run it, print its rows and the machine."""
     args = arguments(description).parse_args(argv)
     device = setup(args)
-    print(markdown_table(run(args.quick, device), machine(device)))
+    start = cpu_times()
+    print(markdown_table(run(args.quick, device), machine(device, since=start)))

@@ -1,10 +1,10 @@
 """Run every benchmark and print one table: figure, measured ratio, target, pass/miss, and the machine.
 
     python benchmarks/run_all.py --quick                               # small sizes, a few minutes on a CPU
-    python benchmarks/run_all.py --device cuda --markdown docs/benchmarks.md   # GPU server sizes
+    python benchmarks/run_all.py --device cuda --markdown README.md docs/benchmarks.md   # GPU server sizes
 
-`--markdown FILE` also writes the table (with the machine and the command) between the
-`<!-- results -->` and `<!-- /results -->` lines of FILE.
+`--markdown FILE...` also writes the table (with the machine and the command) between the
+`<!-- results -->` and `<!-- /results -->` lines of each FILE.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import bench_predictor_flops
 import bench_storage
 import bench_teacher_path
 import bench_train_input
-from common import Result, arguments, machine, markdown_table, setup
+from common import Result, arguments, cpu_times, machine, markdown_table, setup
 
 BENCHMARKS = {
     "cache_overhead": bench_cache_overhead,
@@ -45,9 +45,11 @@ def write_markdown(path: Path, table: str, command: str) -> None:
 def main(argv: list[str]) -> None:
     parser = arguments(__doc__.splitlines()[0])
     parser.add_argument("--only", nargs="+", choices=list(BENCHMARKS), default=list(BENCHMARKS), help="these only")
-    parser.add_argument("--markdown", type=Path, help="write the table into this file's results block")
+    parser.add_argument("--markdown", type=Path, nargs="+", default=[], metavar="FILE",
+                        help="write the table into these files' results blocks (README.md, docs/benchmarks.md)")
     args = parser.parse_args(argv)
     device = setup(args)
+    started = cpu_times()
     results: list[Result] = []
     for name in args.only:
         start = time.perf_counter()
@@ -56,10 +58,10 @@ def main(argv: list[str]) -> None:
             print(f"{'pass' if row.passed else 'MISS'}  {row.figure}: {row.measured} (target {row.target})", flush=True)
         print(f"      {name} took {time.perf_counter() - start:.0f} s", flush=True)
         results += rows
-    table = markdown_table(results, machine(device))
+    table = markdown_table(results, machine(device, since=started))
     print(f"\n{table}")
-    if args.markdown:
-        write_markdown(args.markdown, table, " ".join(["python benchmarks/run_all.py", *argv]))
+    for path in args.markdown:
+        write_markdown(path, table, " ".join(["python benchmarks/run_all.py", *argv]))
 
 
 if __name__ == "__main__":
