@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from come_distill.backbones import GenericTeacher, build
-from come_distill.cache.builder import BuildConfig, build_cache, plan_segments, pool_per_patch
+from come_distill.cache.builder import BuildConfig, build_cache, copy_to_host, plan_segments, pool_per_patch
 from come_distill.cache.cli import main as come_cache
 from come_distill.data.cache_format import read_manifest
 from come_distill.data.cache_reader import Cache, read_shard
@@ -198,3 +198,19 @@ def test_a_generic_teacher_gives_the_same_cache_as_the_native_path(dataset, refe
         for field in ("l2", "l4", "depth_conf", "point_conf"):
             np.testing.assert_array_equal(a[key][field], b[key][field])
     assert read_manifest(out)["backbone"]["name"] == "vggt-tiny-generic"
+
+
+def test_copy_to_host_from_the_cpu_needs_no_waiting():
+    tensors = {"features": {4: torch.randn(1, 2, 3, 3, 8)}, "confidence": {"depth": torch.rand(1, 2, 3, 3)}}
+    host, ready = copy_to_host(tensors)
+    assert ready is None
+    assert torch.equal(host["features"][4], tensors["features"][4]) and host["confidence"]["depth"].device.type == "cpu"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_copy_to_host_from_a_gpu_lands_in_pinned_memory_after_its_event():
+    tensors = {"features": {4: torch.randn(2, 8, 37, 37, 64, device="cuda")}}
+    host, ready = copy_to_host(tensors)
+    tensors["features"][4].mul_(0)  # queued after the copy on the same stream: the copy sees the old values
+    ready.synchronize()
+    assert host["features"][4].is_pinned() and host["features"][4].abs().sum() > 0

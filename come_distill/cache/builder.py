@@ -30,7 +30,7 @@ from ..data.sources import (
     split_trajectories,
 )
 
-__all__ = ["BuildConfig", "BuildSummary", "build_cache", "pool_per_patch", "plan_segments"]
+__all__ = ["BuildConfig", "BuildSummary", "build_cache", "copy_to_host", "pool_per_patch", "plan_segments"]
 
 
 @dataclass
@@ -84,6 +84,24 @@ def pool_per_patch(confidence: torch.Tensor, patch_size: int) -> torch.Tensor:
     b, s, h, w = confidence.shape
     pooled = F.avg_pool2d(confidence.reshape(b * s, 1, h, w).float(), patch_size)
     return pooled.reshape(b, s, h // patch_size, w // patch_size)
+
+
+def copy_to_host(tensors: dict[str, dict[Any, torch.Tensor]]) -> tuple[dict[str, dict[Any, torch.Tensor]], Any]:
+    """Host copies of `{group: {name: tensor}}` and a CUDA event that marks them done (None when they already are).
+
+    From a GPU the copies go to pinned memory without waiting, so the teacher can start on the next
+    batch while they run; whoever reads them first waits on the event.
+    """
+    flat = [t for group in tensors.values() for t in group.values()]
+    if not any(t.is_cuda for t in flat):
+        return {g: {k: t.cpu() for k, t in group.items()} for g, group in tensors.items()}, None
+    host = {
+        g: {k: torch.empty(t.shape, dtype=t.dtype, pin_memory=True).copy_(t, non_blocking=True) for k, t in group.items()}
+        for g, group in tensors.items()
+    }
+    ready = torch.cuda.Event()
+    ready.record()
+    return host, ready
 
 
 def resolve_device(device: str) -> torch.device:
@@ -211,33 +229,52 @@ def build_cache(
     def skip(key: str, reason: str) -> None:
         if cfg.strict:
             raise RuntimeError(f"segment {key}: {reason} (--strict makes this fatal; drop it to skip such segments)")
-        background.put(writer.skip, key, reason)
+        writer.skip(key, reason)
 
+    def count(key: str) -> None:
+        nonlocal done
+        done += 1
+        if progress:
+            progress(done, len(todo), key)
+
+    def store(keys: list[str], host: dict[str, dict[Any, torch.Tensor]], ready: Any, thumbs: np.ndarray,
+              metas: list[dict[str, Any]]) -> None:
+        """On the writer thread: wait for the batch's device-to-host copies, then write or skip each segment."""
+        if ready is not None:
+            ready.synchronize()
+        features = {layer: f.numpy() for layer, f in host["features"].items()}
+        pooled = {t: c.numpy() for t, c in host["confidence"].items()}
+        for i, key in enumerate(keys):
+            bad = [t for t, c in pooled.items() if not np.isfinite(c[i]).all()]
+            if bad:
+                skip(key, f"non-finite teacher confidence ({', '.join(bad)})")
+            else:
+                writer.write(split_of[key], key, {layer: f[i] for layer, f in features.items()},
+                             {t: c[i] for t, c in pooled.items()}, thumbs[i], metas[i])
+                summary.written += 1
+                summary.frames += thumbs.shape[1]
+            count(key)
+
+    def fail(errors: list[dict[str, str]]) -> None:
+        for failed in errors:
+            skip(sample_key(failed["key"]), failed["error"])
+            count(sample_key(failed["key"]))
+
+    dtype = torch.float32 if cfg.feature_dtype == "float32" else torch.float16  # the writer makes int8
     try:
         for batch in loader:
-            for failed in batch["errors"]:
-                skip(sample_key(failed["key"]), failed["error"])
-            done += len(batch["errors"])
+            if batch["errors"]:
+                background.put(fail, batch["errors"])
             if batch["images"] is None:
                 continue
             images = to_unit_float(batch["images"].to(device, non_blocking=True))
             out = teacher(images, layers=list(cfg.layers), targets=list(cfg.targets))
-            dtype = torch.float32 if cfg.feature_dtype == "float32" else torch.float16  # the writer makes int8
-            features = {layer: f.to(dtype).cpu().numpy() for layer, f in out.features.items()}
-            pooled = {t: pool_per_patch(c, patch).cpu().numpy() for t, c in out.confidence.items()}
-            thumbs = batch["thumbs"].numpy()
-            for i, key in enumerate(map(sample_key, batch["keys"])):
-                bad = [t for t, c in pooled.items() if not np.isfinite(c[i]).all()]
-                if bad:
-                    skip(key, f"non-finite teacher confidence ({', '.join(bad)})")
-                else:
-                    background.put(writer.write, split_of[key], key, {layer: f[i] for layer, f in features.items()},
-                                   {t: c[i] for t, c in pooled.items()}, thumbs[i], batch["meta"][i])
-                    summary.written += 1
-                    summary.frames += thumbs.shape[1]
-                done += 1
-                if progress:
-                    progress(done, len(todo), key)
+            host, ready = copy_to_host({
+                "features": {layer: f.to(dtype) for layer, f in out.features.items()},
+                "confidence": {t: pool_per_patch(c, patch) for t, c in out.confidence.items()},
+            })
+            background.put(store, [sample_key(k) for k in batch["keys"]], host, ready, batch["thumbs"].numpy(),
+                           batch["meta"])
         background.close()
     except BaseException:
         background.close(raise_error=False)
