@@ -22,6 +22,7 @@ from typing import Any
 import torch
 from common import Result, interleaved, main, paired_ratio, write_learnable_cache
 
+from come_distill.data.cache_reader import dequantize
 from come_distill.data.datamodule import CacheDataModule
 from come_distill.training.module import DistillModule
 
@@ -29,7 +30,9 @@ TARGET = 0.90
 
 
 def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
-    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+    """What Lightning does with a batch before the step: the transfer, then the DataModule's hook (int8 -> float16)."""
+    moved = {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+    return dequantize(moved)
 
 
 def run(quick: bool, device: torch.device) -> list[Result]:
@@ -59,9 +62,11 @@ def run(quick: bool, device: torch.device) -> list[Result]:
             train_step(batch_)
 
     results = []
-    for fmt in ("wds", "h5"):
+    for fmt, dtype in (("wds", "float16"), ("h5", "float16"), ("wds", "int8")):
         work = Path(tempfile.mkdtemp(prefix=f"bench-train-{fmt}-"))
-        root = write_learnable_cache(work, fmt, {"train": segments}, dim, grid, length, shard_bytes=shard_bytes)
+        root = write_learnable_cache(
+            work, fmt, {"train": segments}, dim, grid, length, feature_dtype=dtype, shard_bytes=shard_bytes
+        )
         data = CacheDataModule(str(root), batch_size=batch, num_workers=workers)
         stream = iter(data.train_dataloader())
         times: dict[str, list[float]] = {"shards": [], "memory": []}
@@ -76,11 +81,12 @@ def run(quick: bool, device: torch.device) -> list[Result]:
         ratio = paired_ratio(times["memory"], times["shards"])  # steps/s from shards / steps/s from memory
         results.append(
             Result(
-                f"3. training steps/s from {fmt} shards / from memory",
+                f"3. training steps/s from {fmt} shards{' (int8 features)' if dtype == 'int8' else ''} / from memory",
                 f"{ratio:.3f}",
                 f">= {TARGET:.2f}",
                 ratio >= TARGET,
-                f"batches of {batch} x {length} frames x {grid[0]}x{grid[1]} x C={dim} float16, {workers} worker(s), "
+                f"batches of {batch} segments of {length} frames (random windows) x {grid[0]}x{grid[1]} x C={dim} "
+                f"{dtype}, {workers} worker(s), "
                 f"{segments} segments, {rounds} rounds of {steps} steps; "
                 f"{steps / statistics.median(times['memory']):.2f} steps/s from memory",
             )

@@ -46,12 +46,14 @@ def segment(rng: np.random.Generator, direction: np.ndarray, segment_length: int
 
 
 def make_cache(root: Path, fmt: str = "wds", counts=None, dim: int = 16, segment_length: int = 4,
-               layers=(4,), targets=("depth",), shard_bytes: int = 200_000, seed: int = 0) -> Path:
+               layers=(4,), targets=("depth",), shard_bytes: int = 200_000, seed: int = 0,
+               feature_dtype: str = "float16") -> Path:
     """Write a complete cache with `counts` segments per split."""
     counts = counts or {"train": 48, "val": 12, "test": 12}
     rng = np.random.default_rng(seed)
     direction = rng.standard_normal(dim).astype(np.float32) / np.sqrt(dim)
-    with CacheWriter(root, header(fmt, dim, segment_length, layers, targets), shard_bytes=shard_bytes) as w:
+    settings = {**header(fmt, dim, segment_length, layers, targets), "feature_dtype": feature_dtype}
+    with CacheWriter(root, settings, shard_bytes=shard_bytes) as w:
         for split, n in counts.items():
             for i in range(n):
                 f, c, t = segment(rng, direction, segment_length, layers, targets)

@@ -26,7 +26,7 @@ from .cache_format import (
     sha256_file,
 )
 
-__all__ = ["Cache", "ShardRecord", "SegmentStream", "read_shard"]
+__all__ = ["Cache", "ShardRecord", "SegmentStream", "dequantize", "read_shard"]
 
 
 @dataclass(frozen=True)
@@ -196,6 +196,8 @@ class SegmentStream(IterableDataset):
     when `skip_corrupt`. `repeat` makes the stream endless (training with `max_steps`).
     `skip_batches` fast-forwards past the batches of `batch_size` that a resumed run already used,
     taking the DataLoader's round-robin over workers into account, so a resumed run sees the same data.
+    Features of an int8 cache come back as float16 unless `dequantize=False`: then as the stored int8
+    with their float16 per-token `scale` [S, h, w, 1], half the bytes to move (see `dequantize`).
     """
 
     def __init__(
@@ -213,8 +215,10 @@ class SegmentStream(IterableDataset):
         skip_corrupt: bool = False,
         skip_batches: int = 0,
         batch_size: int = 1,
+        dequantize: bool = True,
     ) -> None:
         self.cache, self.split = cache, split
+        self.dequantize = dequantize
         self.skip_batches, self.batch_size = skip_batches, batch_size
         self.shards = cache.check_split(split)
         self.layer, self.target = cache.check_layer(layer), cache.check_target(target)
@@ -273,10 +277,12 @@ class SegmentStream(IterableDataset):
                 f"segment {sample['__key__']} of cache {self.cache.root} has non-finite {self.target} "
                 "confidence; rebuild the cache (come-cache skips such segments)"
             )
-        features = torch.from_numpy(sample[feature_field(self.layer)])
-        if self.cache.feature_dtype == "int8":  # per-token scales (cache_format.quantize_int8)
-            features = features.to(torch.float16).mul_(torch.from_numpy(sample[scale_field(self.layer)]))
-        item = {"key": sample["__key__"], "features": features, "target": torch.from_numpy(target)}
+        item = {"key": sample["__key__"], "features": torch.from_numpy(sample[feature_field(self.layer)]),
+                "target": torch.from_numpy(target)}
+        if self.cache.feature_dtype == "int8":
+            item["scale"] = torch.from_numpy(sample[scale_field(self.layer)])
+            if self.dequantize:
+                item = dequantize(item)
         if "thumb" in sample:
             item["thumb"] = torch.from_numpy(sample["thumb"])
         return item
@@ -301,6 +307,16 @@ class SegmentStream(IterableDataset):
     def __iter__(self) -> Iterator[dict[str, Any]]:
         for sample in itertools.islice(self._raw_stream(), self._samples_to_skip(), None):
             yield self._to_tensors(sample)
+
+
+def dequantize(batch: dict[str, Any]) -> dict[str, Any]:
+    """int8 `features` times their per-token `scale` as float16 (a sample or a batch, any device); no `scale`: unchanged."""
+    if "scale" not in batch:
+        return batch
+    batch = dict(batch)
+    scale = batch.pop("scale")
+    batch["features"] = batch["features"].to(torch.float16).mul_(scale)
+    return batch
 
 
 def _buffered_shuffle(stream: Iterator[Any], size: int, rng: random.Random) -> Iterator[Any]:

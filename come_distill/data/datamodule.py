@@ -12,13 +12,13 @@ import lightning as L
 import torch
 from torch.utils.data import DataLoader, default_collate
 
-from .cache_reader import Cache, SegmentStream
+from .cache_reader import Cache, SegmentStream, dequantize
 
 __all__ = ["CacheDataModule", "SegmentAugment", "batch_seed", "collate"]
 
 
 def collate(items: list[dict[str, Any]], augment: SegmentAugment | None = None) -> dict[str, Any]:
-    """Stack segments into a batch: features [B,S,h,w,C], target [B,S,h,w], thumb [B,S,h',w',3].
+    """Stack segments into a batch: features [B,S,h,w,C], target [B,S,h,w], thumb [B,S,h',w',3], int8 scale [B,S,h,w,1].
 
     With `augment`, only the frames it keeps are stacked, so a random window of a segment costs its
     own bytes and not the whole segment's through the pinned copy and the host-to-device transfer.
@@ -28,7 +28,7 @@ def collate(items: list[dict[str, Any]], augment: SegmentAugment | None = None) 
     keys = [it["key"] for it in items]
     frames = augment.frames(keys, len(items[0]["target"])) if augment is not None else None
     batch: dict[str, Any] = {"key": keys}
-    for name in ("features", "target", "thumb"):
+    for name in ("features", "scale", "target", "thumb"):
         if name in items[0]:
             tensors = [it[name] for it in items]
             if frames is not None:
@@ -142,7 +142,7 @@ class CacheDataModule(L.LightningDataModule):
             self.cache, split, self.layer, self.target, shuffle=train, repeat=train,
             shuffle_buffer=hp.shuffle_buffer, seed=hp.seed, with_thumbs=not train,
             verify=hp.verify, skip_corrupt=hp.skip_corrupt,
-            skip_batches=self._consumed_batches() if train else 0, batch_size=hp.batch_size,
+            skip_batches=self._consumed_batches() if train else 0, batch_size=hp.batch_size, dequantize=False,
         )
 
     def _loader(self, split: str, train: bool) -> DataLoader:
@@ -154,6 +154,10 @@ class CacheDataModule(L.LightningDataModule):
             collate_fn=partial(collate, augment=self.augment if train else None),
             persistent_workers=train and workers > 0, pin_memory=torch.cuda.is_available(),
         )
+
+    def on_after_batch_transfer(self, batch: dict[str, Any], dataloader_idx: int) -> dict[str, Any]:
+        """int8 features travel as they are stored and become float16 on the device."""
+        return dequantize(batch)
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", train=True)

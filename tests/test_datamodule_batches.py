@@ -1,4 +1,5 @@
-"""The training augmentation: windows and frame orders drawn per batch, applied as the workers stack it."""
+"""Batches of the DataModule: the augmentation's windows and frame orders, applied as the workers stack a batch,
+and int8 features that travel as stored and become float16 after the transfer."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from come_distill.data.cache_reader import Cache, SegmentStream
 from come_distill.data.datamodule import CacheDataModule, SegmentAugment, collate
 from synthetic_cache import make_cache
 
@@ -61,3 +63,21 @@ def test_only_training_batches_are_augmented(tmp_path):
     assert 2 <= train["features"].shape[1] <= 6 and train["target"].shape[:2] == train["features"].shape[:2]
     expected = data.augment.frames(train["key"], 6)
     assert train["features"].shape[1] == expected.shape[1]
+
+
+def test_int8_features_travel_as_stored_and_are_dequantized_after_the_transfer(tmp_path):
+    root = make_cache(tmp_path / "cache", counts={"train": 4, "val": 4}, segment_length=6, feature_dtype="int8")
+    data = CacheDataModule(str(root), batch_size=2, num_workers=0, crop_segment=False, permute_segment=False)
+    sent = next(iter(data.val_dataloader()))
+    assert sent["features"].dtype == torch.int8 and sent["scale"].shape == (*sent["features"].shape[:-1], 1)
+    arrived = data.on_after_batch_transfer(sent, 0)
+    expected = [item["features"] for item in SegmentStream(Cache(root), "val", 4, "depth")][:2]
+    assert "scale" not in arrived and arrived["features"].dtype == torch.float16
+    assert torch.equal(arrived["features"], torch.stack(expected))  # the same values as dequantised in the reader
+
+    data = CacheDataModule(str(root), batch_size=2, num_workers=0, min_frames=2)
+    train = data.on_after_batch_transfer(next(iter(data.train_dataloader())), 0)
+    full = {item["key"]: item["features"] for item in SegmentStream(Cache(root), "train", 4, "depth")}
+    frames = data.augment.frames(train["key"], 6)
+    for row, key in enumerate(train["key"]):  # features and scales cut by the same window and order
+        assert torch.equal(train["features"][row], full[key][frames[row]])
