@@ -108,7 +108,8 @@ class SegmentFrames(Dataset[dict[str, Any]]):
     An item is ``{"key", "images": uint8 [S,3,H,W], "thumbs": uint8 [S,h,w,3],
     "meta": {"frames", "indices", "source_sizes"}}``, or ``{"key", "error"}`` when a
     frame cannot be read (the error names the file), so the caller can skip and
-    report the segment. Frames of different source sizes are each resized and
+    report the segment. ``to_unit_float`` makes the images the teachers' float input once they are on
+    the device (a quarter of the bytes to move). Frames of different source sizes are each resized and
     cropped to ``size``; their ``[H, W]`` before that are in ``meta["source_sizes"]``.
     """
 
