@@ -80,7 +80,7 @@ class CacheDataModule(L.LightningDataModule):
         num_workers: DataLoader worker processes reading shards.
         crop_segment / permute_segment / min_frames: the training augmentation (see SegmentAugment).
         shuffle_buffer: samples held for shuffling in the training stream.
-        seed: seed of the shard and sample order.
+        seed: seed of the shard and sample order and of the augmentation's draws.
         verify: check each shard's sha256 against the manifest when it is first opened.
         skip_corrupt: skip a corrupt shard with a warning instead of stopping.
         predict_split: the split `predict` runs on.
