@@ -95,7 +95,12 @@ def machine(device: torch.device, since: list[int] | None = None) -> dict[str, s
         cpu = names[0] if names else cpu
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else "none"
-    info = {"cpu": f"{cpu} ({cores} cores)", "gpu": gpu, "torch": torch.__version__, "threads": str(torch.get_num_threads())}
+    info = {
+        "cpu": f"{cpu} ({cores} cores)",
+        "gpu": gpu,
+        "torch": torch.__version__,
+        "threads": str(torch.get_num_threads()),
+    }
     now = cpu_times()
     if since is not None and now is not None:
         spent = [b - a for a, b in zip(since, now, strict=True)]
@@ -212,7 +217,9 @@ def markdown_table(results: Sequence[Result], info: Mapping[str, str]) -> str:
         lines.append(f"| {r.figure} | {r.measured} | {r.target} | {'pass' if r.passed else 'MISS'} | {r.details} |")
     lines.append("")
     steal = f"; CPU time stolen by the VM host during the run: {info['steal']} of busy time" if "steal" in info else ""
-    lines.append(f"Machine: CPU {info['cpu']}; GPU {info['gpu']}; torch {info['torch']}; {info['threads']} threads{steal}.")
+    lines.append(
+        f"Machine: CPU {info['cpu']}; GPU {info['gpu']}; torch {info['torch']}; {info['threads']} threads{steal}."
+    )
     return "\n".join(lines)
 
 

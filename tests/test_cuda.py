@@ -76,7 +76,8 @@ def test_int8_batches_are_dequantised_on_the_gpu_exactly_as_on_the_cpu(tmp_path)
 def test_bf16_mixed_fit_on_the_gpu_learns_and_tests(tmp_path):
     root = make_cache(tmp_path / "cache", counts={"train": 48, "val": 12, "test": 24})
     run = DistillCLI(DistillModule, CacheDataModule, args=[
-        "fit", "--seed_everything", "0", "--data.cache_dir", str(root), "--data.num_workers", "2", "--data.batch_size", "4",
+        "fit", "--seed_everything", "0", "--data.cache_dir", str(root),
+        "--data.num_workers", "2", "--data.batch_size", "4",
         "--model.latent_dim", "32", "--model.num_pairs", "4096", "--model.lr", "3e-3",
         "--trainer.accelerator", "gpu", "--trainer.devices", "1", "--trainer.precision", "bf16-mixed",
         "--trainer.max_steps", "150", "--trainer.val_check_interval", "50",

@@ -95,10 +95,10 @@ def copy_to_host(tensors: dict[str, dict[Any, torch.Tensor]]) -> tuple[dict[str,
     flat = [t for group in tensors.values() for t in group.values()]
     if not any(t.is_cuda for t in flat):
         return {g: {k: t.cpu() for k, t in group.items()} for g, group in tensors.items()}, None
-    host = {
-        g: {k: torch.empty(t.shape, dtype=t.dtype, pin_memory=True).copy_(t, non_blocking=True) for k, t in group.items()}
-        for g, group in tensors.items()
-    }
+    def pinned(t: torch.Tensor) -> torch.Tensor:
+        return torch.empty(t.shape, dtype=t.dtype, pin_memory=True).copy_(t, non_blocking=True)
+
+    host = {g: {k: pinned(t) for k, t in group.items()} for g, group in tensors.items()}
     ready = torch.cuda.Event()
     ready.record()
     return host, ready

@@ -310,7 +310,10 @@ class SegmentStream(IterableDataset):
 
 
 def dequantize(batch: dict[str, Any]) -> dict[str, Any]:
-    """int8 `features` times their per-token `scale` as float16 (a sample or a batch, any device); no `scale`: unchanged."""
+    """int8 `features` times their per-token `scale`, as float16; for a sample or a batch on any device.
+
+    Anything without a `scale` (a float16 or float32 cache) is returned as it is.
+    """
     if "scale" not in batch:
         return batch
     batch = dict(batch)
