@@ -52,9 +52,11 @@ def run(quick: bool, device: torch.device) -> list[Result]:
         loss.backward()
         optimizer.step()
 
-    def from_shards(stream: Iterator[dict[str, Any]], seen: list[dict[str, Any]]) -> None:
+    def from_shards(stream: Iterator[dict[str, Any]], seen: list[dict[str, Any]], moved: list[int]) -> None:
         for _ in range(steps):
-            seen.append(to_device(next(stream), device))
+            batch_ = next(stream)
+            moved.append(sum(v.nbytes for v in batch_.values() if isinstance(v, torch.Tensor)))
+            seen.append(to_device(batch_, device))
             train_step(seen[-1])
 
     def from_memory(seen: list[dict[str, Any]]) -> None:
@@ -70,15 +72,20 @@ def run(quick: bool, device: torch.device) -> list[Result]:
         data = CacheDataModule(str(root), batch_size=batch, num_workers=workers)
         stream = iter(data.train_dataloader())
         times: dict[str, list[float]] = {"shards": [], "memory": []}
+        moved: list[int] = []  # bytes of each timed batch as the workers hand it over
         for index in range(1 + rounds):
             seen: list[dict[str, Any]] = []  # the shard round's batches, which the memory round replays
-            variants = {"shards": partial(from_shards, stream, seen), "memory": partial(from_memory, seen)}
+            sizes: list[int] = []
+            variants = {"shards": partial(from_shards, stream, seen, sizes), "memory": partial(from_memory, seen)}
             for name, part in interleaved(variants, rounds=1, device=device, warmup=0).items():
                 if index:  # the first round starts the workers
                     times[name] += part
+            moved += sizes if index else []
         del stream, seen
         shutil.rmtree(work)
         ratio = paired_ratio(times["memory"], times["shards"])  # steps/s from shards / steps/s from memory
+        step_bytes = statistics.mean(moved)
+        delivered, needed = sum(moved) / sum(times["shards"]), step_bytes * steps / statistics.median(times["memory"])
         results.append(
             Result(
                 f"3. training steps/s from {fmt} shards{' (int8 features)' if dtype == 'int8' else ''} / from memory",
@@ -88,7 +95,8 @@ def run(quick: bool, device: torch.device) -> list[Result]:
                 f"batches of {batch} segments of {length} frames (random windows) x {grid[0]}x{grid[1]} x C={dim} "
                 f"{dtype}, {workers} worker(s), "
                 f"{segments} segments, {rounds} rounds of {steps} steps; "
-                f"{steps / statistics.median(times['memory']):.2f} steps/s from memory",
+                f"{steps / statistics.median(times['memory']):.2f} steps/s from memory; {step_bytes / 1e6:.1f} MB a step "
+                f"handed over by the workers: {delivered / 1e9:.2f} GB/s from shards, {needed / 1e9:.2f} GB/s to keep up",
             )
         )
     return results
