@@ -72,6 +72,12 @@ def held_out_iou(module: DistillModule, root: Path) -> float:
     return scores["iou@0.5"]
 
 
+def iou_change(figure: str, iou: dict[str, float], details: str) -> Result:
+    """The row of an int8-vs-float16 IoU comparison: the change and whether it is within the tolerance."""
+    change = iou["int8"] - iou["float16"]
+    return Result(figure, f"{change:+.4f}", f"within +-{IOU_TOLERANCE}", abs(change) <= IOU_TOLERANCE, details)
+
+
 def teacher_caches(work: Path, quick: bool, device: torch.device) -> dict[str, Path]:
     """`build_cache` of the trained vggt-tiny-synthetic teacher (layer 4, depth) per feature dtype, same scenes."""
     trajectories, frames = (3, 24) if quick else (6, 48)
@@ -128,11 +134,9 @@ def run(quick: bool, device: torch.device) -> list[Result]:
             )
             + f"; C={dim}, {h}x{w} patches, {segments} segments of {length} frames (worst format shown)",
         ),
-        Result(
+        iou_change(
             "5. int8 features: held-out IoU@0.5 change vs float16",
-            f"{iou['int8'] - iou['float16']:+.4f}",
-            f"within +-{IOU_TOLERANCE}",
-            abs(iou["int8"] - iou["float16"]) <= IOU_TOLERANCE,
+            iou,
             f"IoU@0.5 float16 {iou['float16']:.4f}, int8 {iou['int8']:.4f} ({steps} steps, C={train_dim}, "
             f"{counts['test']} test segments); int8 relative RMS error {100 * error:.2f}% (C={dim}); "
             "int8 cache / float16 cache: "
@@ -141,11 +145,9 @@ def run(quick: bool, device: torch.device) -> list[Result]:
                 for fmt in FORMATS
             ),
         ),
-        Result(
+        iou_change(
             "5. int8 features of a trained teacher: held-out IoU@0.5 change vs float16",
-            f"{real_iou['int8'] - real_iou['float16']:+.4f}",
-            f"within +-{IOU_TOLERANCE}",
-            abs(real_iou["int8"] - real_iou["float16"]) <= IOU_TOLERANCE,
+            real_iou,
             f"vggt-tiny-synthetic layer 4 (C={real_dim}) on generated scenes, {tests} test "
             f"segments of 8x224x224: IoU@0.5 float16 {real_iou['float16']:.4f}, int8 {real_iou['int8']:.4f} "
             f"({steps} steps each); the float16-trained predictor on int8 test features {crossed:.4f} "
