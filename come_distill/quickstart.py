@@ -18,17 +18,22 @@ from .training.module import DistillModule
 __all__ = ["main"]
 
 LAYER = 4  # of the tiny preset's 6 encoder blocks: a middle layer, as 15 of 24 is for VGGT-1B
+DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"  # the checkout's, from any folder
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the whole pipeline on the embedded default; every stage resumes if run again."""
     p = argparse.ArgumentParser(prog="come-quickstart", description=__doc__)
     p.add_argument("--out", type=Path, default=Path("quickstart"), help="working directory (default quickstart/)")
-    p.add_argument("--config", default="configs/tiny.yaml", help="come-train config for the CPU run")
+    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
+                   help="come-train config for the CPU run (default: configs/tiny.yaml of this checkout)")
     p.add_argument("--envs", type=int, default=4, help="generated environments")
     p.add_argument("--trajectories", type=int, default=3, help="trajectories per environment")
     p.add_argument("--frames", type=int, default=32, help="frames per trajectory")
     args = p.parse_args(argv)
+    if not args.config.is_file():
+        p.error(f"come-train config {args.config} does not exist; pass --config with the path of configs/tiny.yaml "
+                "from the come-distill checkout")
     console = Console()
     data, cache = args.out / "tartanair", args.out / "cache"
 
@@ -41,8 +46,8 @@ def main(argv: list[str] | None = None) -> int:
                       batch_size=2, workers=2, shard_bytes=64 << 20)
     report(build_with_progress(cfg, console), cache, console)
 
-    console.rule("3/4 come-train fit --config " + args.config)
-    common = ["--config", args.config, "--data.cache_dir", str(cache), "--trainer.default_root_dir", str(args.out / "runs")]
+    console.rule(f"3/4 come-train fit --config {args.config}")
+    common = ["--config", str(args.config), "--data.cache_dir", str(cache), "--trainer.default_root_dir", str(args.out / "runs")]
     fit = DistillCLI(DistillModule, CacheDataModule, args=["fit", *common])
     best = fit.trainer.checkpoint_callback.best_model_path
 
