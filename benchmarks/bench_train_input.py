@@ -14,13 +14,14 @@ import shutil
 import statistics
 import sys
 import tempfile
+import time
 from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
 from typing import Any
 
 import torch
-from common import Result, interleaved, main, paired_ratio, write_learnable_cache
+from common import Result, interleaved, main, paired_ratio, sync, write_learnable_cache
 
 from come_distill.data.cache_reader import dequantize
 from come_distill.data.datamodule import CacheDataModule
@@ -33,6 +34,27 @@ def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
     """What Lightning does with a batch before the step: the transfer, then the DataModule's hook (int8 -> float16)."""
     moved = {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
     return dequantize(moved)
+
+
+def loader_alone(stream: Iterator[dict[str, Any]], steps: int, device: torch.device) -> float:
+    """Bytes/s the loader hands over with no training: to the GPU, or on a CPU copied once, as the pin thread would."""
+    staging = torch.empty(0, dtype=torch.uint8)
+    total = 0
+    sync(device)
+    start = time.perf_counter()
+    for _ in range(steps):
+        batch_ = next(stream)
+        for value in batch_.values():
+            if isinstance(value, torch.Tensor):
+                total += value.nbytes
+                if device.type == "cuda":
+                    value.to(device, non_blocking=True)
+                else:
+                    flat = value.reshape(-1).view(torch.uint8)
+                    staging = staging if staging.numel() >= flat.numel() else torch.empty(flat.numel(), dtype=torch.uint8)
+                    staging[: flat.numel()].copy_(flat)
+    sync(device)
+    return total / (time.perf_counter() - start)
 
 
 def run(quick: bool, device: torch.device) -> list[Result]:
@@ -81,6 +103,7 @@ def run(quick: bool, device: torch.device) -> list[Result]:
                 if index:  # the first round starts the workers
                     times[name] += part
             moved += sizes if index else []
+        alone = loader_alone(stream, steps, device)
         del stream, seen
         shutil.rmtree(work)
         ratio = paired_ratio(times["memory"], times["shards"])  # steps/s from shards / steps/s from memory
@@ -96,7 +119,8 @@ def run(quick: bool, device: torch.device) -> list[Result]:
                 f"{dtype}, {workers} worker(s), "
                 f"{segments} segments, {rounds} rounds of {steps} steps; "
                 f"{steps / statistics.median(times['memory']):.2f} steps/s from memory; {step_bytes / 1e6:.1f} MB a step "
-                f"handed over by the workers: {delivered / 1e9:.2f} GB/s from shards, {needed / 1e9:.2f} GB/s to keep up",
+                f"handed over by the workers: {delivered / 1e9:.2f} GB/s from shards, {needed / 1e9:.2f} GB/s to keep up, "
+                f"{alone / 1e9:.2f} GB/s from the loader alone",
             )
         )
     return results
