@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from come_distill.data.cache_format import CacheError, CorruptShardError, quantize_int8, read_manifest
-from come_distill.data.cache_reader import Cache, SegmentStream, read_shard
+from come_distill.data.cache_reader import Cache, SegmentStream, ShardFrames, read_shard
 from come_distill.data.cache_writer import CacheSettingsError, CacheWriteError, CacheWriter, merge_rank_manifests
 from synthetic_cache import header, make_cache, segment
 
@@ -241,3 +241,37 @@ def test_rank_manifests_merge_into_one(tmp_path):
     names = [s["name"] for s in merged["splits"]["train"]["shards"]]
     assert any("-r000-" in n for n in names) and any("-r001-" in n for n in names)
     assert sorted(_read_all(tmp_path)) == sorted(s[0] for s in samples)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+@pytest.mark.parametrize("dtype", ["float16", "int8"])
+def test_shard_frames_read_exactly_the_frames_asked_for(tmp_path, fmt, dtype):
+    root = make_cache(tmp_path / "c", fmt, counts={"train": 3}, segment_length=6, feature_dtype=dtype)
+    shard = Cache(root).shards("train")[0]
+    eager = list(read_shard(shard.path, fmt, ("l4",)))
+    lazy = list(read_shard(shard.path, fmt, ("l4", "depth_conf"), lazy=("l4",)))
+    assert [s["__key__"] for s in lazy] == [s["__key__"] for s in eager]
+    for full, sample in zip(eager, lazy):
+        frames = sample["l4"]
+        assert isinstance(frames, ShardFrames) and frames.shape == full["l4"].shape and frames.dtype == full["l4"].dtype
+        assert isinstance(sample["depth_conf"], np.ndarray)  # only the lazy field is left in the shard
+        for order in ([0, 1, 2, 3, 4, 5], [2, 3, 4], [5, 0, 3, 4, 1], [4], []):
+            got = frames.read(torch.tensor(order, dtype=torch.long))
+            assert np.array_equal(got.numpy(), full["l4"][order])
+        assert np.array_equal(frames.read().numpy(), full["l4"])
+
+
+def test_shard_frames_of_a_shard_cut_short_are_an_error(tmp_path):
+    root = make_cache(tmp_path / "c", "wds", counts={"train": 1}, segment_length=4)
+    shard = Cache(root).shards("train")[0]
+    frames = next(read_shard(shard.path, "wds", ("l4",), lazy=("l4",)))["l4"]
+    with open(shard.path, "r+b") as f:
+        f.truncate(frames.where + 100)
+    with pytest.raises(CacheError, match="ends inside the l4 array"):
+        frames.read()
+
+
+def test_lazy_features_of_an_int8_cache_need_dequantize_off(tmp_path):
+    cache = Cache(make_cache(tmp_path / "c", counts={"train": 2}, feature_dtype="int8"))
+    with pytest.raises(ValueError, match="dequantize=False"):
+        SegmentStream(cache, "train", 4, "depth", lazy_features=True)

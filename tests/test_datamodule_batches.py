@@ -3,6 +3,7 @@ and int8 features that travel as stored and become float16 after the transfer.""
 
 from __future__ import annotations
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -75,9 +76,17 @@ def test_int8_features_travel_as_stored_and_are_dequantized_after_the_transfer(t
     assert "scale" not in arrived and arrived["features"].dtype == torch.float16
     assert torch.equal(arrived["features"], torch.stack(expected))  # the same values as dequantised in the reader
 
+
+@pytest.mark.parametrize(("fmt", "dtype"), [("wds", "float16"), ("h5", "float16"), ("wds", "int8"), ("h5", "int8")])
+def test_training_batches_read_only_their_window_and_equal_the_full_segments_cut(tmp_path, fmt, dtype):
+    root = make_cache(tmp_path / "cache", fmt, counts={"train": 6}, segment_length=6, feature_dtype=dtype)
     data = CacheDataModule(str(root), batch_size=2, num_workers=0, min_frames=2)
-    train = data.on_after_batch_transfer(next(iter(data.train_dataloader())), 0)
-    full = {item["key"]: item["features"] for item in SegmentStream(Cache(root), "train", 4, "depth")}
-    frames = data.augment.frames(train["key"], 6)
-    for row, key in enumerate(train["key"]):  # features and scales cut by the same window and order
-        assert torch.equal(train["features"][row], full[key][frames[row]])
+    full = {item["key"]: item for item in SegmentStream(Cache(root), "train", 4, "depth")}  # read whole, float16
+    batches = iter(data.train_dataloader())
+    for _ in range(3):
+        train = data.on_after_batch_transfer(next(batches), 0)
+        frames = data.augment.frames(train["key"], 6)
+        assert train["features"].shape[1] == frames.shape[1] and train["features"].dtype == torch.float16
+        for row, key in enumerate(train["key"]):  # features, scales and targets cut by the same window and order
+            assert torch.equal(train["features"][row], full[key]["features"][frames[row]])
+            assert torch.equal(train["target"][row], full[key]["target"][frames[row]])

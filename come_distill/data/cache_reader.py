@@ -26,7 +26,7 @@ from .cache_format import (
     sha256_file,
 )
 
-__all__ = ["Cache", "ShardRecord", "SegmentStream", "dequantize", "read_shard"]
+__all__ = ["Cache", "ShardFrames", "ShardRecord", "SegmentStream", "dequantize", "read_shard"]
 
 
 @dataclass(frozen=True)
@@ -134,11 +134,68 @@ class Cache:
         return bad
 
 
-def _tar_samples(path: Path, wanted: dict[str, str]) -> Iterator[dict[str, Any]]:
+@dataclass(frozen=True)
+class ShardFrames:
+    """A sample's `[S, ...]` array left in its shard, so that only the frames a batch keeps are read.
+
+    `where` is the byte offset of the array's data in a tar shard, or the row of the HDF5 dataset named
+    `field`. A training batch keeps a window of about half the frames: reading only those halves the
+    disk traffic, and a shuffle buffer of these costs nothing.
+    """
+
+    path: Path
+    fmt: str
+    field: str
+    where: int
+    shape: tuple[int, ...]
+    dtype: np.dtype
+
+    def read(self, frames: torch.Tensor | None = None) -> torch.Tensor:
+        """Frames `frames` (indices into S, any order; all of them by default) as a tensor `[len(frames), ...]`."""
+        order = list(range(self.shape[0])) if frames is None else [int(f) for f in frames]
+        out = np.empty((len(order), *self.shape[1:]), self.dtype)
+        runs = _runs(order)
+        if self.fmt == "h5":
+            with h5py.File(self.path, "r") as h5:
+                for at, first, count in runs:
+                    h5[self.field].read_direct(out, np.s_[self.where, first : first + count], np.s_[at : at + count])
+        else:
+            frame_bytes = out[0].nbytes if len(out) else 0
+            with open(self.path, "rb") as f:
+                for at, first, count in runs:
+                    f.seek(self.where + first * frame_bytes)
+                    if f.readinto(memoryview(out[at : at + count]).cast("B")) != count * frame_bytes:
+                        raise CacheError(f"shard {self.path} ends inside the {self.field} array of a sample")
+        return torch.from_numpy(out)
+
+
+def _runs(order: list[int]) -> list[tuple[int, int, int]]:
+    """`(position, first frame, count)` of each run of consecutive frames in `order`."""
+    runs: list[tuple[int, int, int]] = []
+    for at, frame in enumerate(order):
+        if runs and runs[-1][1] + runs[-1][2] == frame:
+            runs[-1] = (runs[-1][0], runs[-1][1], runs[-1][2] + 1)
+        else:
+            runs.append((at, frame, 1))
+    return runs
+
+
+def _npy_header(f: Any) -> tuple[tuple[int, ...], np.dtype]:
+    """Shape and dtype of the `.npy` array at `f`'s position, leaving `f` at its data."""
+    version = np.lib.format.read_magic(f)
+    read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    shape, fortran, dtype = read_header(f)
+    if fortran:
+        raise CacheError(f"{getattr(f, 'name', 'an array')} holds a Fortran-ordered array; come-cache writes C order")
+    return tuple(shape), dtype
+
+
+def _tar_samples(path: Path, wanted: dict[str, str], lazy: frozenset[str] = frozenset()) -> Iterator[dict[str, Any]]:
     """Samples of a webdataset tar (consecutive members `{key}.{field}.{ext}`) with the `wanted` member suffixes.
 
     Each wanted `.npy` is read straight from the file into its array (one copy): webdataset's streaming
-    reader joins 10 kB blocks, several times slower for arrays of tens of megabytes.
+    reader joins 10 kB blocks, several times slower for arrays of tens of megabytes. Fields in `lazy`
+    come back as `ShardFrames`, only their header read.
     """
     sample: dict[str, Any] = {}
     with open(path, "rb") as raw, tarfile.open(fileobj=raw, mode="r:") as tar:
@@ -150,14 +207,25 @@ def _tar_samples(path: Path, wanted: dict[str, str]) -> Iterator[dict[str, Any]]
             sample["__key__"] = key
             if suffix in wanted:
                 raw.seek(member.offset_data)
-                npy = suffix.endswith(".npy")
-                sample[wanted[suffix]] = np.load(raw, allow_pickle=False) if npy else raw.read(member.size)
+                field = wanted[suffix]
+                if field in lazy:
+                    shape, dtype = _npy_header(raw)
+                    sample[field] = ShardFrames(path, "wds", field, raw.tell(), shape, dtype)
+                elif suffix.endswith(".npy"):
+                    sample[field] = np.load(raw, allow_pickle=False)
+                else:
+                    sample[field] = raw.read(member.size)
     if sample:
         yield sample
 
 
-def read_shard(path: Path, fmt: str, fields: tuple[str, ...]) -> Iterator[dict[str, Any]]:
-    """Samples of one shard with the asked fields (arrays, and `meta` as a dict) plus `__key__`."""
+def read_shard(
+    path: Path, fmt: str, fields: tuple[str, ...], lazy: tuple[str, ...] = ()
+) -> Iterator[dict[str, Any]]:
+    """Samples of one shard with the asked fields (arrays, and `meta` as a dict) plus `__key__`.
+
+    Fields also in `lazy` come back as `ShardFrames`, read later and only in part.
+    """
     if fmt == "h5":
         with h5py.File(path, "r") as h5:
             missing = [f for f in fields if f not in h5]
@@ -167,12 +235,15 @@ def read_shard(path: Path, fmt: str, fields: tuple[str, ...]) -> Iterator[dict[s
             for i, key in enumerate(keys):
                 sample = {"__key__": key}
                 for f in fields:
+                    if f in lazy:
+                        sample[f] = ShardFrames(path, "h5", f, i, h5[f].shape[1:], h5[f].dtype)
+                        continue
                     value = h5[f][i]
                     sample[f] = json.loads(value) if f == "meta" else np.asarray(value)
                 yield sample
         return
     names = {f"{f}.json" if f == "meta" else f"{f}.npy": f for f in fields}
-    for sample in _tar_samples(path, names):
+    for sample in _tar_samples(path, names, frozenset(lazy)):
         missing = [name for name, f in names.items() if f not in sample]
         if missing:
             raise CacheError(f"sample {sample['__key__']} in shard {path} lacks field {missing[0]}")
@@ -198,6 +269,8 @@ class SegmentStream(IterableDataset):
     taking the DataLoader's round-robin over workers into account, so a resumed run sees the same data.
     Features of an int8 cache come back as float16 unless `dequantize=False`: then as the stored int8
     with their float16 per-token `scale` [S, h, w, 1], half the bytes to move (see `dequantize`).
+    `lazy_features` leaves the features in the shard as `ShardFrames`, for a collate that reads only
+    the frames it keeps (it needs `dequantize=False` for an int8 cache).
     """
 
     def __init__(
@@ -216,9 +289,12 @@ class SegmentStream(IterableDataset):
         skip_batches: int = 0,
         batch_size: int = 1,
         dequantize: bool = True,
+        lazy_features: bool = False,
     ) -> None:
+        if lazy_features and dequantize and cache.feature_dtype == "int8":
+            raise ValueError("lazy_features of an int8 cache need dequantize=False (dequantise after the read)")
         self.cache, self.split = cache, split
-        self.dequantize = dequantize
+        self.dequantize, self.lazy_features = dequantize, lazy_features
         self.skip_batches, self.batch_size = skip_batches, batch_size
         self.shards = cache.check_split(split)
         self.layer, self.target = cache.check_layer(layer), cache.check_target(target)
@@ -265,7 +341,8 @@ class SegmentStream(IterableDataset):
         for shard in shards:
             if not self._check(shard):
                 continue
-            for sample in read_shard(shard.path, self.cache.format, self.fields):
+            lazy = (feature_field(self.layer),) if self.lazy_features else ()
+            for sample in read_shard(shard.path, self.cache.format, self.fields, lazy):
                 index += 1
                 if whole_shards or (index - 1) % consumers == consumer:
                     yield sample
@@ -277,8 +354,10 @@ class SegmentStream(IterableDataset):
                 f"segment {sample['__key__']} of cache {self.cache.root} has non-finite {self.target} "
                 "confidence; rebuild the cache (come-cache skips such segments)"
             )
-        item = {"key": sample["__key__"], "features": torch.from_numpy(sample[feature_field(self.layer)]),
-                "target": torch.from_numpy(target)}
+        features = sample[feature_field(self.layer)]
+        if not isinstance(features, ShardFrames):
+            features = torch.from_numpy(features)
+        item = {"key": sample["__key__"], "features": features, "target": torch.from_numpy(target)}
         if self.cache.feature_dtype == "int8":
             item["scale"] = torch.from_numpy(sample[scale_field(self.layer)])
             if self.dequantize:

@@ -12,7 +12,7 @@ import lightning as L
 import torch
 from torch.utils.data import DataLoader, default_collate
 
-from .cache_reader import Cache, SegmentStream, dequantize
+from .cache_reader import Cache, SegmentStream, ShardFrames, dequantize
 
 __all__ = ["CacheDataModule", "SegmentAugment", "batch_seed", "collate"]
 
@@ -21,19 +21,22 @@ def collate(items: list[dict[str, Any]], augment: SegmentAugment | None = None) 
     """Stack segments into a batch: features [B,S,h,w,C], target [B,S,h,w], thumb [B,S,h',w',3], int8 scale [B,S,h,w,1].
 
     With `augment`, only the frames it keeps are stacked, so a random window of a segment costs its
-    own bytes and not the whole segment's through the pinned copy and the host-to-device transfer.
+    own bytes and not the whole segment's through the pinned copy and the host-to-device transfer;
+    features still in their shard (`ShardFrames`) are read for those frames only.
     `default_collate` stacks straight into shared memory in a DataLoader worker, saving the copy that
     sending an ordinary tensor to the main process makes.
     """
     keys = [it["key"] for it in items]
     frames = augment.frames(keys, len(items[0]["target"])) if augment is not None else None
     batch: dict[str, Any] = {"key": keys}
+    rows = list(frames) if frames is not None else [None] * len(items)
     for name in ("features", "scale", "target", "thumb"):
         if name in items[0]:
-            tensors = [it[name] for it in items]
-            if frames is not None:
-                tensors = [t[index] for t, index in zip(tensors, frames, strict=True)]
-            batch[name] = default_collate(tensors)
+            values = [
+                value.read(index) if isinstance(value, ShardFrames) else value if index is None else value[index]
+                for value, index in zip((it[name] for it in items), rows, strict=True)
+            ]
+            batch[name] = default_collate(values)
     return batch
 
 
@@ -143,6 +146,7 @@ class CacheDataModule(L.LightningDataModule):
             shuffle_buffer=hp.shuffle_buffer, seed=hp.seed, with_thumbs=not train,
             verify=hp.verify, skip_corrupt=hp.skip_corrupt,
             skip_batches=self._consumed_batches() if train else 0, batch_size=hp.batch_size, dequantize=False,
+            lazy_features=train,
         )
 
     def _loader(self, split: str, train: bool) -> DataLoader:
