@@ -23,17 +23,20 @@ from typing import Any
 import torch
 from common import Result, interleaved, main, paired_ratio, sync, write_learnable_cache
 
-from come_distill.data.cache_reader import dequantize
 from come_distill.data.datamodule import CacheDataModule
 from come_distill.training.module import DistillModule
 
 TARGET = 0.90
 
 
-def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
-    """What Lightning does with a batch before the step: the transfer, then the DataModule's hook (int8 -> float16)."""
+def to_device(batch: dict[str, Any], device: torch.device, data: CacheDataModule) -> dict[str, Any]:
+    """What Lightning does with a batch before the step: the transfer, then the DataModule's hook (int8 -> float16).
+
+    On a CPU a batch ring's tensors stay views of its slots, which later batches overwrite: a replay
+    then trains on other values of the same shapes, which costs the same time.
+    """
     moved = {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-    return dequantize(moved)
+    return data.on_after_batch_transfer(moved, 0)
 
 
 def loader_alone(stream: Iterator[dict[str, Any]], steps: int, device: torch.device) -> float:
@@ -74,11 +77,13 @@ def run(quick: bool, device: torch.device) -> list[Result]:
         loss.backward()
         optimizer.step()
 
-    def from_shards(stream: Iterator[dict[str, Any]], seen: list[dict[str, Any]], moved: list[int]) -> None:
+    def from_shards(
+        stream: Iterator[dict[str, Any]], seen: list[dict[str, Any]], moved: list[int], data: CacheDataModule
+    ) -> None:
         for _ in range(steps):
             batch_ = next(stream)
             moved.append(sum(v.nbytes for v in batch_.values() if isinstance(v, torch.Tensor)))
-            seen.append(to_device(batch_, device))
+            seen.append(to_device(batch_, device, data))
             train_step(seen[-1])
 
     def from_memory(seen: list[dict[str, Any]]) -> None:
@@ -86,19 +91,20 @@ def run(quick: bool, device: torch.device) -> list[Result]:
             train_step(batch_)
 
     results = []
-    for fmt, dtype in (("wds", "float16"), ("h5", "float16"), ("wds", "int8")):
+    for fmt, dtype, ring in (("wds", "float16", False), ("h5", "float16", False), ("wds", "int8", False),
+                             ("wds", "float16", True)):
         work = Path(tempfile.mkdtemp(prefix=f"bench-train-{fmt}-"))
         root = write_learnable_cache(
             work, fmt, {"train": segments}, dim, grid, length, feature_dtype=dtype, shard_bytes=shard_bytes
         )
-        data = CacheDataModule(str(root), batch_size=batch, num_workers=workers)
+        data = CacheDataModule(str(root), batch_size=batch, num_workers=workers, batch_ring=ring)
         stream = iter(data.train_dataloader())
         times: dict[str, list[float]] = {"shards": [], "memory": []}
         moved: list[int] = []  # bytes of each timed batch as the workers hand it over
         for index in range(1 + rounds):
             seen: list[dict[str, Any]] = []  # the shard round's batches, which the memory round replays
             sizes: list[int] = []
-            variants = {"shards": partial(from_shards, stream, seen, sizes), "memory": partial(from_memory, seen)}
+            variants = {"shards": partial(from_shards, stream, seen, sizes, data), "memory": partial(from_memory, seen)}
             for name, part in interleaved(variants, rounds=1, device=device, warmup=0).items():
                 if index:  # the first round starts the workers
                     times[name] += part
@@ -111,7 +117,8 @@ def run(quick: bool, device: torch.device) -> list[Result]:
         delivered, needed = sum(moved) / sum(times["shards"]), step_bytes * steps / statistics.median(times["memory"])
         results.append(
             Result(
-                f"3. training steps/s from {fmt} shards{' (int8 features)' if dtype == 'int8' else ''} / from memory",
+                f"3. training steps/s from {fmt} shards{' (int8 features)' if dtype == 'int8' else ''}"
+                f"{' through data.batch_ring' if ring else ''} / from memory",
                 f"{ratio:.3f}",
                 f">= {TARGET:.2f}",
                 ratio >= TARGET,

@@ -8,6 +8,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from come_distill.data.batch_ring import BatchRing, RingLoader
 from come_distill.data.cache_reader import Cache, SegmentStream
 from come_distill.data.datamodule import CacheDataModule, SegmentAugment, collate
 from synthetic_cache import make_cache
@@ -90,3 +91,41 @@ def test_training_batches_read_only_their_window_and_equal_the_full_segments_cut
         for row, key in enumerate(train["key"]):  # features, scales and targets cut by the same window and order
             assert torch.equal(train["features"][row], full[key]["features"][frames[row]])
             assert torch.equal(train["target"][row], full[key]["target"][frames[row]])
+
+
+@pytest.mark.parametrize(("fmt", "dtype", "workers"), [("wds", "float16", 0), ("h5", "int8", 2), ("wds", "int8", 2)])
+def test_batch_ring_gives_the_same_batches_as_the_ordinary_loader(tmp_path, fmt, dtype, workers):
+    root = make_cache(tmp_path / "cache", fmt, counts={"train": 10}, segment_length=6, feature_dtype=dtype)
+    plain = CacheDataModule(str(root), batch_size=2, num_workers=workers)
+    ringed = CacheDataModule(str(root), batch_size=2, num_workers=workers, batch_ring=True)
+    loader = ringed.train_dataloader()
+    assert isinstance(loader, RingLoader) and len(loader.ring.buffers) == (4 * workers if workers else 3)
+    expected, got = iter(plain.train_dataloader()), iter(loader)
+    for _ in range(30):  # several passes of every slot, each batch checked before its slot is reused
+        a, b = plain.on_after_batch_transfer(next(expected), 0), ringed.on_after_batch_transfer(next(got), 0)
+        assert b["key"] == a["key"] and isinstance(b["__slot__"], int)
+        for name in ("features", "target"):
+            assert b[name].dtype == a[name].dtype and torch.equal(b[name], a[name])
+    got.close()  # stops the workers; the next pass starts with every slot free
+    again = ringed.on_after_batch_transfer(next(iter(loader)), 0)
+    assert again["key"] == plain.on_after_batch_transfer(next(iter(plain.train_dataloader())), 0)["key"]
+
+
+def test_batch_ring_slots_come_back_only_after_later_batches(tmp_path):
+    ring = BatchRing(workers=0, per_worker=2, nbytes=4096)
+    source = ({"key": [str(i)], **dict(zip(("__slot__", "__shapes__"), _fill(ring, i)))} for i in range(6))
+    seen = []
+    for batch in RingLoader(source, ring, hold=1):
+        seen.append((batch["key"], float(batch["features"][0])))
+    assert seen == [([str(i)], float(i)) for i in range(6)]
+
+
+def _fill(ring, value):
+    slot, views = ring.acquire({"features": ((1,), torch.float32)})
+    views["features"].fill_(value)
+    return slot, {"features": ((1,), torch.float32)}
+
+
+def test_a_batch_larger_than_a_slot_is_an_error():
+    with pytest.raises(ValueError, match="does not fit a slot of 64 bytes"):
+        BatchRing(workers=0, per_worker=1, nbytes=64).acquire({"features": ((4, 8), torch.float32)})

@@ -64,3 +64,16 @@ def test_resumed_fit_ends_with_the_same_weights(cache, uninterrupted, tmp_path):
     for key in weights:
         torch.testing.assert_close(resumed[key], weights[key], rtol=1e-5, atol=1e-6)
 
+
+
+def test_batch_ring_trains_to_the_same_weights_and_resumes(cache, uninterrupted, tmp_path):
+    weights, root = uninterrupted
+    ringed, ring_root = fit(cache, tmp_path / "ring", "--trainer.max_steps", "12", "--data.batch_ring", "true")
+    assert losses(ring_root) == losses(root)
+    for key in weights:
+        torch.testing.assert_close(ringed[key], weights[key], rtol=0, atol=0)
+    middle = glob.glob(str(ring_root / "lightning_logs" / "version_0" / "checkpoints" / "step6.ckpt"))[0]
+    resumed, _ = fit(cache, tmp_path / "resumed", "--trainer.max_steps", "12", "--data.batch_ring", "true",
+                     "--ckpt_path", middle)
+    for key in weights:
+        torch.testing.assert_close(resumed[key], weights[key], rtol=1e-5, atol=1e-6)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import random
 import tarfile
 import warnings
@@ -150,23 +151,34 @@ class ShardFrames:
     shape: tuple[int, ...]
     dtype: np.dtype
 
-    def read(self, frames: torch.Tensor | None = None) -> torch.Tensor:
-        """Frames `frames` (indices into S, any order; all of them by default) as a tensor `[len(frames), ...]`."""
+    def read(self, frames: torch.Tensor | None = None, out: torch.Tensor | None = None) -> torch.Tensor:
+        """Frames `frames` (indices into S, any order; all of them by default) as a tensor `[len(frames), ...]`.
+
+        With `out` (contiguous, of that shape and dtype) they are read into it.
+        """
         order = list(range(self.shape[0])) if frames is None else [int(f) for f in frames]
-        out = np.empty((len(order), *self.shape[1:]), self.dtype)
+        if out is None:
+            out = torch.from_numpy(np.empty((len(order), *self.shape[1:]), self.dtype))
+        result, out = out, out.numpy()
         runs = _runs(order)
-        if self.fmt == "h5":
+        if self.fmt == "h5" and order:
             with h5py.File(self.path, "r") as h5:
                 for at, first, count in runs:
                     h5[self.field].read_direct(out, np.s_[self.where, first : first + count], np.s_[at : at + count])
-        else:
-            frame_bytes = out[0].nbytes if len(out) else 0
+        elif order:
+            frame_bytes = out[0].nbytes
             with open(self.path, "rb") as f:
-                for at, first, count in runs:
-                    f.seek(self.where + first * frame_bytes)
-                    if f.readinto(memoryview(out[at : at + count]).cast("B")) != count * frame_bytes:
+                lo = min(order)
+                if sorted(order) == list(range(lo, lo + len(order))):  # a window in any order: one read
+                    slot = {frame: at for at, frame in enumerate(order)}
+                    parts = [(lo, [memoryview(out[slot[frame]]).cast("B") for frame in sorted(order)])]
+                else:
+                    parts = [(first, [memoryview(out[at : at + count]).cast("B")]) for at, first, count in runs]
+                for first, buffers in parts:
+                    expected = sum(b.nbytes for b in buffers)
+                    if os.preadv(f.fileno(), buffers, self.where + first * frame_bytes) != expected:
                         raise CacheError(f"shard {self.path} ends inside the {self.field} array of a sample")
-        return torch.from_numpy(out)
+        return result
 
 
 def _runs(order: list[int]) -> list[tuple[int, int, int]]:

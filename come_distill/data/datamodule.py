@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import zlib
 from dataclasses import dataclass
 from functools import partial
@@ -9,27 +10,34 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
 from torch.utils.data import DataLoader, default_collate
 
+from .batch_ring import BatchRing, RingLoader
 from .cache_reader import Cache, SegmentStream, ShardFrames, dequantize
 
 __all__ = ["CacheDataModule", "SegmentAugment", "batch_seed", "collate"]
 
 
-def collate(items: list[dict[str, Any]], augment: SegmentAugment | None = None) -> dict[str, Any]:
+def collate(
+    items: list[dict[str, Any]], augment: SegmentAugment | None = None, ring: BatchRing | None = None
+) -> dict[str, Any]:
     """Stack segments into a batch: features [B,S,h,w,C], target [B,S,h,w], thumb [B,S,h',w',3], int8 scale [B,S,h,w,1].
 
     With `augment`, only the frames it keeps are stacked, so a random window of a segment costs its
     own bytes and not the whole segment's through the pinned copy and the host-to-device transfer;
     features still in their shard (`ShardFrames`) are read for those frames only.
     `default_collate` stacks straight into shared memory in a DataLoader worker, saving the copy that
-    sending an ordinary tensor to the main process makes.
+    sending an ordinary tensor to the main process makes. With `ring` the batch is written into a free
+    slot of it instead, and what is returned is the ticket `RingLoader` turns back into the batch.
     """
     keys = [it["key"] for it in items]
     frames = augment.frames(keys, len(items[0]["target"])) if augment is not None else None
     batch: dict[str, Any] = {"key": keys}
     rows = list(frames) if frames is not None else [None] * len(items)
+    if ring is not None:
+        return _collate_into(ring, items, keys, rows)
     for name in ("features", "scale", "target", "thumb"):
         if name in items[0]:
             values = [
@@ -38,6 +46,28 @@ def collate(items: list[dict[str, Any]], augment: SegmentAugment | None = None) 
             ]
             batch[name] = default_collate(values)
     return batch
+
+
+def _collate_into(
+    ring: BatchRing, items: list[dict[str, Any]], keys: list[str], rows: list[torch.Tensor | None]
+) -> dict[str, Any]:
+    """`collate` into a slot of `ring`: each segment's kept frames read or copied straight to their place."""
+    first, shapes = items[0], {}
+    for name in ("features", "scale", "target", "thumb"):
+        if name in first:
+            value = first[name]
+            frames = value.shape[0] if rows[0] is None else len(rows[0])
+            dtype = torch.from_numpy(np.empty(0, value.dtype)).dtype if isinstance(value, ShardFrames) else value.dtype
+            shapes[name] = ((len(items), frames, *value.shape[1:]), dtype)
+    slot, out = ring.acquire(shapes)
+    for i, (item, index) in enumerate(zip(items, rows, strict=True)):
+        for name in shapes:
+            value = item[name]
+            if isinstance(value, ShardFrames):
+                value.read(index, out=out[name][i])
+            else:
+                out[name][i].copy_(value if index is None else value[index])
+    return {"key": keys, "__slot__": slot, "__shapes__": shapes}
 
 
 def batch_seed(keys: list[str], salt: int) -> int:
@@ -87,6 +117,10 @@ class CacheDataModule(L.LightningDataModule):
         verify: check each shard's sha256 against the manifest when it is first opened.
         skip_corrupt: skip a corrupt shard with a warning instead of stopping.
         predict_split: the split `predict` runs on.
+        batch_ring: training batches go through a ring of reusable shared buffers, page-locked once on a
+            GPU, that the workers read the kept frames straight into (see `batch_ring`): no fresh shared
+            memory and no pinning copy per batch, for VGGT-1B-sized batches. Its slots take about
+            4 batches of memory a worker, at the full segment length.
     """
 
     def __init__(
@@ -104,6 +138,7 @@ class CacheDataModule(L.LightningDataModule):
         verify: bool = True,
         skip_corrupt: bool = False,
         predict_split: str = "test",
+        batch_ring: bool = False,
     ) -> None:
         super().__init__()
         if batch_size < 1:
@@ -116,6 +151,7 @@ class CacheDataModule(L.LightningDataModule):
         self.layer = self.cache.check_layer(layer)
         self.target = self.cache.check_target(target)
         self.augment = SegmentAugment(crop_segment, permute_segment, min_frames, seed)
+        self._ring_loader: RingLoader | None = None
 
     # Values the CLI links into the model (what it was trained on travels with its checkpoint).
     @property
@@ -159,12 +195,37 @@ class CacheDataModule(L.LightningDataModule):
             persistent_workers=train and workers > 0, pin_memory=torch.cuda.is_available(),
         )
 
+    def _ring_train_loader(self) -> RingLoader:
+        """The training loader over a `BatchRing` sized for the largest batch (the whole segment kept)."""
+        hp, cache = self.hparams, self.cache
+        tokens = hp.batch_size * cache.segment_length * math.prod(cache.grid)
+        scale = 2 if cache.feature_dtype == "int8" else 0  # float16 per-token scales
+        per_token = cache.feature_dim * np.dtype(cache.feature_dtype).itemsize + 4 + scale  # + float32 target
+        workers, hold, prefetch = hp.num_workers, 2, 2  # RingLoader's hold; the DataLoader's prefetch_factor
+        per_worker = (prefetch if workers else 0) + -(-hold // max(workers, 1)) + 1
+        ring = BatchRing(workers, per_worker, nbytes=tokens * per_token + 3 * 4096)
+        if self.trainer is not None and self.trainer.strategy.root_device.type == "cuda":
+            ring.register()
+        # Fresh workers each pass: they must not outlive it while its slots are handed out again.
+        loader = DataLoader(
+            self._stream("train", True), batch_size=hp.batch_size, num_workers=hp.num_workers,
+            collate_fn=partial(collate, augment=self.augment, ring=ring),
+        )
+        self._ring_loader = RingLoader(loader, ring, hold)
+        return self._ring_loader
+
     def on_after_batch_transfer(self, batch: dict[str, Any], dataloader_idx: int) -> dict[str, Any]:
-        """int8 features travel as they are stored and become float16 on the device."""
+        """int8 features travel as they are stored and become float16 on the device; ring slots are marked copied."""
+        if self._ring_loader is not None:
+            self._ring_loader.mark_transferred(batch)
         return dequantize(batch)
 
-    def train_dataloader(self) -> DataLoader:
-        return self._loader("train", train=True)
+    def teardown(self, stage: str) -> None:
+        if self._ring_loader is not None:
+            self._ring_loader.ring.unregister()
+
+    def train_dataloader(self) -> DataLoader | RingLoader:
+        return self._ring_train_loader() if self.hparams.batch_ring else self._loader("train", train=True)
 
     def val_dataloader(self) -> DataLoader:
         return self._loader("val", train=False)

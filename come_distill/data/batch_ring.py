@@ -1,0 +1,138 @@
+"""Reusable batch buffers in shared memory: training workers read into them, the GPU copies out of them.
+
+The usual DataLoader path gives every batch fresh shared memory, which the main process then copies
+into pinned memory on one thread before the transfer; at VGGT-1B sizes (hundreds of MB a batch) that
+copy, not the GPU, can set the pace. Here a fixed ring of slots is allocated once before the workers
+start, page-locked once with `cudaHostRegister` when training on a GPU, and a worker reads a batch's
+frames straight from the shard into one of its free slots. The main process wraps the slot in tensors,
+the transfer copies from it directly, and the slot is marked free once that copy is done.
+
+Each worker owns its own slots and only the worker marks a slot taken, only the main process marks it
+free: no lock is shared, so a worker stopped at any point leaves nothing locked.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Iterable, Iterator, Sequence
+from typing import Any
+
+import torch
+from torch.utils.data import get_worker_info
+
+__all__ = ["BatchRing", "RingLoader"]
+
+_ALIGN = 4096
+_POLL_SECONDS = 0.001
+
+
+class BatchRing:
+    """`per_worker` shared buffers of `nbytes` for each of `workers` DataLoader workers (0: the main process).
+
+    A worker holds at most its prefetched batches (`prefetch_factor`, 2) and the main process a few more
+    (`RingLoader.hold`), so `prefetch_factor + ceil(hold / workers) + 1` slots a worker never runs dry.
+    """
+
+    def __init__(self, workers: int, per_worker: int, nbytes: int) -> None:
+        if per_worker < 1 or nbytes < 1:
+            raise ValueError(f"a batch ring needs at least one slot of at least one byte, got {per_worker} x {nbytes}")
+        self.workers, self.per_worker, self.nbytes = max(workers, 1), per_worker, nbytes
+        count = self.workers * per_worker
+        self.buffers = [torch.empty(nbytes, dtype=torch.uint8).share_memory_() for _ in range(count)]
+        self.taken = torch.zeros(count, dtype=torch.uint8).share_memory_()
+        self._registered: list[int] = []
+
+    def acquire(self, shapes: dict[str, tuple[Sequence[int], torch.dtype]]) -> tuple[int, dict[str, torch.Tensor]]:
+        """One of this worker's free slots (waiting for one) and tensors of `shapes` laid out in it."""
+        info = get_worker_info()
+        worker = info.id if info is not None else 0
+        mine = range(worker * self.per_worker, (worker + 1) * self.per_worker)
+        while True:
+            for slot in mine:
+                if not self.taken[slot]:
+                    self.taken[slot] = 1
+                    return slot, self.views(slot, shapes)
+            time.sleep(_POLL_SECONDS)
+
+    def views(self, slot: int, shapes: dict[str, tuple[Sequence[int], torch.dtype]]) -> dict[str, torch.Tensor]:
+        """Tensors of `shapes` over slot `slot`, one after the other, each page-aligned."""
+        buffer, offset, out = self.buffers[slot], 0, {}
+        for name, (shape, dtype) in shapes.items():
+            size = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+            if offset + size > self.nbytes:
+                raise ValueError(f"a batch of {dict(shapes)} does not fit a slot of {self.nbytes} bytes")
+            out[name] = buffer[offset : offset + size].view(dtype).view(*shape)
+            offset += -(-size // _ALIGN) * _ALIGN
+        return out
+
+    def release(self, slot: int) -> None:
+        """Mark `slot` free for its worker."""
+        self.taken[slot] = 0
+
+    def reset(self) -> None:
+        """Every slot free again: for a new pass, once the previous pass's workers are gone."""
+        self.taken.zero_()
+
+    def register(self) -> None:
+        """Page-lock every slot for the GPU (once), so copies from them run asynchronously at full speed."""
+        cudart = torch.cuda.cudart()
+        for buffer in self.buffers:
+            code = int(cudart.cudaHostRegister(buffer.data_ptr(), buffer.numel(), 0))
+            if code:
+                raise RuntimeError(f"cudaHostRegister of a {buffer.numel()}-byte batch slot failed (CUDA error {code})")
+            self._registered.append(buffer.data_ptr())
+
+    def unregister(self) -> None:
+        """Undo `register`."""
+        if not self._registered:
+            return
+        cudart = torch.cuda.cudart()
+        while self._registered:
+            cudart.cudaHostUnregister(self._registered.pop())
+
+
+class RingLoader:
+    """Iterates a DataLoader whose collate fills `ring` slots and returns tickets; yields the batches as tensors.
+
+    A ticket is a batch dict whose `__slot__` names its slot and `__shapes__` the tensors in it. A slot
+    is released once `hold` later batches have been handed out and the device copy of its batch (an
+    event recorded by `mark_transferred`) is complete; Lightning fetches one batch ahead of the step.
+    """
+
+    def __init__(self, loader: Iterable[dict[str, Any]], ring: BatchRing, hold: int = 2) -> None:
+        self.loader, self.ring, self.hold = loader, ring, hold
+        self._events: dict[int, Any] = {}
+
+    def mark_transferred(self, batch: dict[str, Any]) -> None:
+        """Record, on the current CUDA stream, that `batch` has been copied to the device."""
+        if "__slot__" in batch and torch.cuda.is_available():
+            event = torch.cuda.Event()
+            event.record()
+            self._events[batch["__slot__"]] = event
+
+    def _release(self, slot: int) -> None:
+        event = self._events.pop(slot, None)
+        if event is not None:
+            event.synchronize()
+        self.ring.release(slot)
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        self.ring.reset()
+        self._events.clear()
+        held: deque[int] = deque()
+        tickets = iter(self.loader)
+        try:
+            for ticket in tickets:
+                while len(held) >= self.hold:
+                    self._release(held.popleft())
+                slot, shapes = ticket.pop("__slot__"), ticket.pop("__shapes__")
+                held.append(slot)
+                yield {**ticket, **self.ring.views(slot, shapes), "__slot__": slot}
+        finally:
+            shutdown = getattr(tickets, "_shutdown_workers", None)  # stop the workers before the slots are reused
+            if shutdown is not None:
+                shutdown()
+            while held:
+                self._release(held.popleft())
