@@ -35,3 +35,5 @@ data:
   num_workers: 4
   crop_segment: true
   permute_segment: true
+  # batch_ring: true   # reusable page-locked batch buffers (about 4 batches of RAM a worker); see
+  #                    # docs/benchmarks.md, figure 3, for when the input pipeline is what limits a GPU

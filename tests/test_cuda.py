@@ -1,4 +1,4 @@
-"""The GPU paths against the CPU ones: bf16 teacher, cache builder, int8 transfer, a bf16-mixed training run.
+"""The GPU paths against the CPU ones: bf16 teacher, cache builder, int8 transfer, batch ring, bf16-mixed training.
 
 Skipped without CUDA; on a GPU machine `python3 -m pytest -q tests/test_cuda.py` runs them in a minute or two.
 """
@@ -11,6 +11,7 @@ import torch
 
 from come_distill.backbones import build
 from come_distill.cache.builder import BuildConfig, build_cache
+from come_distill.data.batch_ring import BatchRing
 from come_distill.data.cache_reader import Cache, dequantize, read_shard
 from come_distill.data.datamodule import CacheDataModule
 from come_distill.training.cli import DistillCLI
@@ -73,11 +74,20 @@ def test_int8_batches_are_dequantised_on_the_gpu_exactly_as_on_the_cpu(tmp_path)
     assert on_gpu["features"].is_cuda and torch.equal(on_gpu["features"].cpu(), dequantize(batch)["features"])
 
 
-def test_bf16_mixed_fit_on_the_gpu_learns_and_tests(tmp_path):
+def test_batch_ring_slots_are_page_locked_while_registered():
+    ring = BatchRing(workers=1, per_worker=2, nbytes=1 << 20)
+    ring.register()
+    assert all(buffer.is_pinned() for buffer in ring.buffers)
+    ring.unregister()
+    assert not any(buffer.is_pinned() for buffer in ring.buffers)
+
+
+@pytest.mark.parametrize("ring", ["false", "true"])
+def test_bf16_mixed_fit_on_the_gpu_learns_and_tests(tmp_path, ring):
     root = make_cache(tmp_path / "cache", counts={"train": 48, "val": 12, "test": 24})
     run = DistillCLI(DistillModule, CacheDataModule, args=[
         "fit", "--seed_everything", "0", "--data.cache_dir", str(root),
-        "--data.num_workers", "2", "--data.batch_size", "4",
+        "--data.num_workers", "2", "--data.batch_size", "4", "--data.batch_ring", ring,
         "--model.latent_dim", "32", "--model.num_pairs", "4096", "--model.lr", "3e-3",
         "--trainer.accelerator", "gpu", "--trainer.devices", "1", "--trainer.precision", "bf16-mixed",
         "--trainer.max_steps", "150", "--trainer.val_check_interval", "50",
