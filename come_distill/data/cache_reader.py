@@ -159,26 +159,27 @@ class ShardFrames:
         order = list(range(self.shape[0])) if frames is None else [int(f) for f in frames]
         if out is None:
             out = torch.from_numpy(np.empty((len(order), *self.shape[1:]), self.dtype))
-        result, out = out, out.numpy()
-        runs = _runs(order)
-        if self.fmt == "h5" and order:
+        if not order:
+            return out
+        array = out.numpy()
+        if self.fmt == "h5":
             with h5py.File(self.path, "r") as h5:
-                for at, first, count in runs:
-                    h5[self.field].read_direct(out, np.s_[self.where, first : first + count], np.s_[at : at + count])
-        elif order:
-            frame_bytes = out[0].nbytes
-            with open(self.path, "rb") as f:
-                lo = min(order)
-                if sorted(order) == list(range(lo, lo + len(order))):  # a window in any order: one read
-                    slot = {frame: at for at, frame in enumerate(order)}
-                    parts = [(lo, [memoryview(out[slot[frame]]).cast("B") for frame in sorted(order)])]
-                else:
-                    parts = [(first, [memoryview(out[at : at + count]).cast("B")]) for at, first, count in runs]
-                for first, buffers in parts:
-                    expected = sum(b.nbytes for b in buffers)
-                    if os.preadv(f.fileno(), buffers, self.where + first * frame_bytes) != expected:
-                        raise CacheError(f"shard {self.path} ends inside the {self.field} array of a sample")
-        return result
+                for at, first, count in _runs(order):
+                    h5[self.field].read_direct(array, np.s_[self.where, first : first + count], np.s_[at : at + count])
+            return out
+        lo = min(order)
+        if sorted(order) == list(range(lo, lo + len(order))):  # a window in any order: one read
+            slot = {frame: at for at, frame in enumerate(order)}
+            parts = [(lo, [memoryview(array[slot[frame]]).cast("B") for frame in sorted(order)])]
+        else:
+            parts = [(first, [memoryview(array[at : at + count]).cast("B")]) for at, first, count in _runs(order)]
+        frame_bytes = array[0].nbytes
+        with open(self.path, "rb") as f:
+            for first, buffers in parts:
+                expected = sum(b.nbytes for b in buffers)
+                if os.preadv(f.fileno(), buffers, self.where + first * frame_bytes) != expected:
+                    raise CacheError(f"shard {self.path} ends inside the {self.field} array of a sample")
+        return out
 
 
 def _runs(order: list[int]) -> list[tuple[int, int, int]]:
