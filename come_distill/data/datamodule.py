@@ -20,6 +20,9 @@ from .cache_reader import Cache, SegmentStream, ShardFrames, dequantize
 __all__ = ["CacheDataModule", "SegmentAugment", "batch_seed", "collate"]
 
 
+BATCH_FIELDS = ("features", "scale", "target", "thumb")  # what a batch stacks, where its items have them
+
+
 def collate(
     items: list[dict[str, Any]], augment: SegmentAugment | None = None, ring: BatchRing | None = None
 ) -> dict[str, Any]:
@@ -34,11 +37,11 @@ def collate(
     """
     keys = [it["key"] for it in items]
     frames = augment.frames(keys, len(items[0]["target"])) if augment is not None else None
-    batch: dict[str, Any] = {"key": keys}
     rows = list(frames) if frames is not None else [None] * len(items)
     if ring is not None:
         return _collate_into(ring, items, keys, rows)
-    for name in ("features", "scale", "target", "thumb"):
+    batch: dict[str, Any] = {"key": keys}
+    for name in BATCH_FIELDS:
         if name in items[0]:
             values = [
                 value.read(index) if isinstance(value, ShardFrames) else value if index is None else value[index]
@@ -53,7 +56,7 @@ def _collate_into(
 ) -> dict[str, Any]:
     """`collate` into a slot of `ring`: each segment's kept frames read or copied straight to their place."""
     first, shapes = items[0], {}
-    for name in ("features", "scale", "target", "thumb"):
+    for name in BATCH_FIELDS:
         if name in first:
             value = first[name]
             frames = value.shape[0] if rows[0] is None else len(rows[0])
