@@ -23,9 +23,9 @@ from common import Result, interleaved, main, paired_ratio
 from come_distill.backbones import build
 from come_distill.cache import builder
 from come_distill.cache.builder import BuildConfig, build_cache, plan_segments
-from come_distill.data.cache_format import SPLITS
-from come_distill.data.images import SegmentFrames, to_unit_float
-from come_distill.synthetic import generate_dataset
+from come_distill.cache.format import SPLITS
+from come_distill.sources.images import SegmentFrames, to_unit_float
+from come_distill.demo.synthetic import generate_dataset
 
 TARGET = 1.10
 

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from common import Result, interleaved, main
 
-from come_distill.losses import ranking_loss
+from come_distill.training.losses import ranking_loss
 
 EXPONENTS = range(12, 19)
 SLOPE_RANGE = (0.8, 1.2)

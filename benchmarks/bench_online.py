@@ -31,15 +31,15 @@ from common import Result, interleaved, main, vggt_flops
 from come_distill.backbones import build
 from come_distill.backbones.vggt import VGGT, VGGTConfig
 from come_distill.cache.builder import BuildConfig, build_cache
-from come_distill.data.cache_reader import Cache
-from come_distill.data.images import default_thumb_size
-from come_distill.synthetic import generate_dataset
+from come_distill.cache.reader import Cache
+from come_distill.sources.images import default_thumb_size
+from come_distill.demo.synthetic import generate_dataset
 from come_distill.training.cli import come_train
 
 ABLATION = (1, 4, 12)
 RECIPE_STEPS, RECIPE_BATCH, RECIPE_FRAMES, RECIPE_SIZE, RECIPE_LAYER = 2000, 32, 32, 518, 15
 ASSUMED_GPU_FLOPS = 400e12  # bf16, about 40% of an H100's dense peak: only for the labelled estimate
-ONLINE = "come_distill.data.online.OnlineDataModule"
+ONLINE = "come_distill.training.online.OnlineDataModule"
 QUIET = ["--trainer.logger", "false", "--trainer.enable_progress_bar", "false", "--trainer.enable_model_summary",
          "false", "--trainer.check_val_every_n_epoch", "null", "--trainer.limit_val_batches", "1",
          "--model.log_images", "0"]

@@ -23,7 +23,7 @@ from torch import nn
 
 from come_distill.backbones import build
 from come_distill.backbones.dpt import DPTHead
-from come_distill.backbones.layers import Block
+from come_distill.common.layers import Block
 from come_distill.backbones.vggt import VGGT, VGGTConfig
 
 CAMERA_ITERATIONS, CAMERA_TRUNK_DEPTH, CAMERA_HEADS = 4, 4, 16

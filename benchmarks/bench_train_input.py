@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from common import Result, interleaved, main, paired_ratio, sync, write_learnable_cache
 
-from come_distill.data.datamodule import CacheDataModule
+from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.module import DistillModule
 
 TARGET = 0.90

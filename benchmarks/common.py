@@ -25,7 +25,7 @@ from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 from come_distill.accelerate.cost import interleaved, paired_ratio, sync  # noqa: E402  (the one timing loop)
 from come_distill.backbones.vggt import VGGT  # noqa: E402
 from come_distill.cache.builder import resolve_device  # noqa: E402
-from come_distill.data.cache_writer import CacheWriter  # noqa: E402
+from come_distill.cache.writer import CacheWriter  # noqa: E402
 
 __all__ = [
     "Result",

@@ -19,7 +19,7 @@ model:
   lr: 1.0e-3
   max_steps: 300
 data:
-  class_path: come_distill.data.online.OnlineDataModule
+  class_path: come_distill.training.online.OnlineDataModule
   init_args:
     data: quickstart/tartanair
     model: vggt-tiny-synthetic

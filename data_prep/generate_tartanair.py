@@ -1,4 +1,4 @@
-"""Write a small synthetic dataset in the TartanAir v1 layout (see come_distill.synthetic and README.md here)."""
+"""Write a small synthetic dataset in the TartanAir v1 layout (see come_distill.demo.synthetic and README.md here)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from come_distill.synthetic import DIFFICULTIES, ENV_NAMES, generate_dataset
+from come_distill.demo.synthetic import DIFFICULTIES, ENV_NAMES, generate_dataset
 
 
 def _size(text: str) -> tuple[int, int]:

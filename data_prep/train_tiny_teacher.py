@@ -2,7 +2,7 @@
 
 The network is :class:`~come_distill.backbones.vggt.VGGT` with the :data:`VGGT_TINY` architecture and
 the depth head only (the point head is not trained and not shipped). It learns VGGT's depth objective
-on procedural TartanAir-layout scenes (:func:`come_distill.synthetic.generate_dataset`: many envs of
+on procedural TartanAir-layout scenes (:func:`come_distill.demo.synthetic.generate_dataset`: many envs of
 every scene kind and lighting, Easy and Hard camera motions) rendered at the quick start's geometry
 (640x480 frames seen at 224 rows, centre-cropped to 224x224):
 
@@ -48,9 +48,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from come_distill.backbones.presets_trained import VGGT_TINY_SYNTHETIC_CHECKPOINT
 from come_distill.backbones.vggt import VGGT, VGGT_TINY, VGGTConfig
 from come_distill.cache.builder import pool_per_patch, resolve_device
-from come_distill.data.images import load_rgb, preprocess
-from come_distill.data.sources import find_trajectories
-from come_distill.synthetic import SKY_DEPTH, generate_dataset
+from come_distill.sources.images import load_rgb, preprocess
+from come_distill.sources.datasets import find_trajectories
+from come_distill.demo.synthetic import SKY_DEPTH, generate_dataset
 
 #: Model input (H, W): the ``vggt-tiny`` default, as the quick start caches it.
 SIZE = (224, 224)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import torch
 
-from come_distill.data.cache_reader import Cache, SegmentStream
-from come_distill.masks import activate
-from come_distill.metrics import MergeMaskIoU
+from come_distill.cache.reader import Cache, SegmentStream
+from come_distill.evaluation.masks import activate
+from come_distill.evaluation.metrics import MergeMaskIoU
 
 
 @torch.no_grad()

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from come_distill.data.cache_writer import CacheWriter
-from come_distill.synthetic import generate_dataset
+from come_distill.cache.writer import CacheWriter
+from come_distill.demo.synthetic import generate_dataset
 
 GRID = (9, 12)
 

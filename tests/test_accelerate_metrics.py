@@ -13,10 +13,10 @@ from come_distill.accelerate.data import cover_crop_depth, depth_file
 from come_distill.accelerate.depth import depth_errors, pixel_mask
 from come_distill.accelerate.report import aggregate, mean_ci
 from come_distill.accelerate.theory import block_flops
-from come_distill.backbones.layers import Block
-from come_distill.data.images import preprocess
-from come_distill.intervals import t_975
-from come_distill.synthetic import SKY_DEPTH
+from come_distill.common.layers import Block
+from come_distill.sources.images import preprocess
+from come_distill.evaluation.statistics import t_975
+from come_distill.demo.synthetic import SKY_DEPTH
 
 
 def test_depth_errors_by_hand() -> None:

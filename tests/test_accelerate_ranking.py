@@ -9,7 +9,7 @@ import pytest
 
 from come_distill.accelerate.run import AccelerateConfig, prepare, run
 from come_distill.accelerate.scorers import TINY_PREDICTOR as PREDICTOR
-from come_distill.synthetic import generate_dataset
+from come_distill.demo.synthetic import generate_dataset
 
 SCORERS = ("teacher", "predictor", "random", "inverted_teacher")
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from come_distill.masks import expand_mask_to_patches, iou, merge_mask
+from come_distill.evaluation.masks import expand_mask_to_patches, iou, merge_mask
 from come_distill.training.visualize import (
     LABEL_HEIGHT,
     LABEL_WIDTH,

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from come_distill.config_files import CONFIG_DIR, config_names, resolve_config, resolve_config_args
+from come_distill.common.configs import CONFIG_DIR, config_names, resolve_config, resolve_config_args
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted(p.relative_to(ROOT / "configs").as_posix() for p in (ROOT / "configs").rglob("*.yaml"))

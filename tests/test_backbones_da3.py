@@ -15,7 +15,7 @@ from synthetic_cache import make_cache
 
 from come_distill.backbones import DA3, CheckpointError, GenericTeacher, Teacher, build
 from come_distill.backbones.da3 import DA3_CHECKPOINT, UNBUILT_PREFIXES, DA3Config
-from come_distill.data.datamodule import CacheDataModule
+from come_distill.training.datamodule import CacheDataModule
 from come_distill.predictor import ConfidencePredictor
 from come_distill.training.cli import DistillCLI
 from come_distill.training.module import DistillModule
@@ -288,9 +288,9 @@ def test_reference_recipe_validates_the_released_come_predictor(tmp_path) -> Non
 def test_cache_and_a_short_training_on_da3_tiny(tmp_path) -> None:
     """come-cache with da3-tiny writes its layer features and pooled depth_conf; come-train fits on them."""
     from come_distill.cache.builder import BuildConfig, build_cache, plan_segments
-    from come_distill.data.cache_format import read_manifest
-    from come_distill.data.cache_reader import Cache, read_shard
-    from come_distill.data.images import SegmentFrames, to_unit_float
+    from come_distill.cache.format import read_manifest
+    from come_distill.cache.reader import Cache, read_shard
+    from come_distill.sources.images import SegmentFrames, to_unit_float
     from reference import patch_means
     from synthetic_cache import small_tartanair
 

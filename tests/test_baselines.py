@@ -4,8 +4,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-import come_distill.baselines as baselines
-from come_distill.baselines import (
+import come_distill.evaluation.baselines as baselines
+from come_distill.evaluation.baselines import (
     FASTVGGT_SEED,
     KEPT,
     fastvggt_scores,
@@ -14,8 +14,8 @@ from come_distill.baselines import (
     random_scores,
     tome_scores,
 )
-from come_distill.evaluate import BASELINE_LABELS, BASELINES, evaluate_baselines
-from come_distill.masks import merge_mask
+from come_distill.evaluation.evaluate import BASELINE_LABELS, BASELINES, evaluate_baselines
+from come_distill.evaluation.masks import merge_mask
 from synthetic_cache import make_cache
 
 

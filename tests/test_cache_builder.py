@@ -10,11 +10,11 @@ import torch
 from come_distill.backbones import GenericTeacher, build
 from come_distill.cache.builder import BuildConfig, build_cache, copy_to_host, plan_segments, pool_per_patch
 from come_distill.cache.cli import main as come_cache
-from come_distill.data.cache_format import read_manifest
-from come_distill.data.cache_reader import Cache, read_shard
-from come_distill.data.cache_writer import CacheSettingsError
-from come_distill.data.images import SegmentFrames, to_unit_float
-from come_distill.data.sources import LayoutError
+from come_distill.cache.format import read_manifest
+from come_distill.cache.reader import Cache, read_shard
+from come_distill.cache.writer import CacheSettingsError
+from come_distill.sources.images import SegmentFrames, to_unit_float
+from come_distill.sources.datasets import LayoutError
 from reference import patch_means, reference_file
 from synthetic_cache import small_tartanair
 

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from come_distill.data import cache_writer
-from come_distill.data.cache_format import CacheError, CorruptShardError, quantize_int8, read_manifest
-from come_distill.data.cache_reader import Cache, SegmentStream, ShardFrames, read_shard
-from come_distill.data.cache_writer import CacheSettingsError, CacheWriteError, CacheWriter, merge_rank_manifests
+from come_distill.cache import writer as cache_writer
+from come_distill.cache.format import CacheError, CorruptShardError, quantize_int8, read_manifest
+from come_distill.cache.reader import Cache, SegmentStream, ShardFrames, read_shard
+from come_distill.cache.writer import CacheSettingsError, CacheWriteError, CacheWriter, merge_rank_manifests
 from synthetic_cache import header, make_cache, segment
 
 FORMATS = ["wds", "h5"]

@@ -11,9 +11,9 @@ import torch
 
 from come_distill.backbones import build
 from come_distill.cache.builder import BuildConfig, build_cache
-from come_distill.data.batch_ring import BatchRing
-from come_distill.data.cache_reader import Cache, dequantize, read_shard
-from come_distill.data.datamodule import CacheDataModule
+from come_distill.training.batch_ring import BatchRing
+from come_distill.cache.reader import Cache, dequantize, read_shard
+from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.cli import DistillCLI
 from come_distill.training.module import DistillModule
 from synthetic_cache import make_cache, small_tartanair

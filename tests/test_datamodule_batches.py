@@ -13,9 +13,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from come_distill.data.batch_ring import BatchRing, RingLoader
-from come_distill.data.cache_reader import Cache, SegmentStream, read_shard
-from come_distill.data.datamodule import CacheDataModule, SegmentAugment, collate
+from come_distill.training.batch_ring import BatchRing, RingLoader
+from come_distill.cache.reader import Cache, SegmentStream, read_shard
+from come_distill.training.datamodule import CacheDataModule, SegmentAugment, collate
 from synthetic_cache import make_cache
 
 

@@ -14,7 +14,7 @@ import pytest
 import torch
 from lightning.pytorch.callbacks import Callback
 
-from come_distill.data.cache_reader import Cache
+from come_distill.cache.reader import Cache
 from synthetic_cache import make_cache
 
 PER_RANK, STEPS = 2, 4

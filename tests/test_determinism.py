@@ -8,7 +8,7 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from come_distill.data.datamodule import CacheDataModule
+from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.cli import DistillCLI
 from come_distill.training.module import DistillModule
 from synthetic_cache import make_cache

@@ -9,7 +9,7 @@ from reference import reference_file
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from come_distill.export import INFO_KEYS, PREDICTOR_KEYS, SAFETENSORS_NAME, load_predictor, main
+from come_distill.export.cli import INFO_KEYS, PREDICTOR_KEYS, SAFETENSORS_NAME, load_predictor, main
 from come_distill.predictor import ConfidencePredictor
 
 HPARAMS = dict(

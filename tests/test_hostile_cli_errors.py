@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from come_distill.cli_errors import DEBUG_ENV, INTERRUPTED, run_command
+from come_distill.common.errors import DEBUG_ENV, INTERRUPTED, run_command
 
 
 def fails(error: BaseException):

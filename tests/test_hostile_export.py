@@ -8,8 +8,8 @@ import pickle
 import pytest
 import torch
 
-from come_distill.export import export, load_predictor, save_safetensors
-from come_distill.export import main as come_export
+from come_distill.export.cli import export, load_predictor, save_safetensors
+from come_distill.export.cli import main as come_export
 from come_distill.predictor import ConfidencePredictor
 from come_distill.training.cli import main as come_train
 from synthetic_cache import make_cache

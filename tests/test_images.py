@@ -10,7 +10,7 @@ import torch
 from PIL import Image
 from torch.utils.data import DataLoader
 
-from come_distill.data.images import (
+from come_distill.sources.images import (
     ImageError,
     SegmentFrames,
     collate_segments,
@@ -20,7 +20,7 @@ from come_distill.data.images import (
     thumbnail,
     to_unit_float,
 )
-from come_distill.data.sources import Segment
+from come_distill.sources.datasets import Segment
 
 
 def _png(path: Path, img: np.ndarray) -> Path:

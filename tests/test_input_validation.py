@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from come_distill.data.datamodule import CacheDataModule
+from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.cli import DistillCLI
 from come_distill.training.module import DistillModule
 from evaluation import split_iou

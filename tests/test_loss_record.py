@@ -6,7 +6,7 @@ import csv
 
 from synthetic_cache import make_cache
 
-from come_distill.data.datamodule import CacheDataModule
+from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.cli import DistillCLI
 from come_distill.training.loss_record import LOSS_RECORD, read_loss_records
 from come_distill.training.module import DistillModule

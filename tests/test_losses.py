@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import chisquare, spearmanr
 
-from come_distill.losses import LOSSES, get_loss, mse_loss, ranking_loss, register_loss, sample_ordered_pairs
+from come_distill.training.losses import LOSSES, get_loss, mse_loss, ranking_loss, register_loss, sample_ordered_pairs
 
 small_targets = st.lists(st.integers(0, 4), min_size=1, max_size=30).map(lambda v: torch.tensor([v], dtype=torch.float))
 

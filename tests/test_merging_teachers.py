@@ -10,7 +10,7 @@ from reference import reference_file
 
 from come_distill.backbones import Pi3, Pi3Config, Teacher, build
 from come_distill.backbones.dinov2 import imagenet_normalize
-from come_distill.masks import expand_mask_to_patches, merge_mask
+from come_distill.evaluation.masks import expand_mask_to_patches, merge_mask
 from come_distill.merging import MergeSettings, run_dense, run_merged
 
 LAYER = 3

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from come_distill.config_files import resolve_config
-from come_distill.quickstart import DEFAULT_CONFIG, main
+from come_distill.common.configs import resolve_config
+from come_distill.demo.quickstart import DEFAULT_CONFIG, main
 
 
 def test_default_config_is_the_shipped_tiny_yaml(tmp_path, monkeypatch):

@@ -18,9 +18,9 @@ import torch
 import webdataset as wds
 
 from come_distill.cache.cli import main as come_cache
-from come_distill.data.cache_format import CacheError, CorruptShardError, read_manifest
-from come_distill.data.cache_reader import Cache, SegmentStream, read_shard
-from come_distill.data.datamodule import CacheDataModule
+from come_distill.cache.format import CacheError, CorruptShardError, read_manifest
+from come_distill.cache.reader import Cache, SegmentStream, read_shard
+from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.cli import DistillCLI
 from come_distill.training.module import DistillModule
 from synthetic_cache import make_cache

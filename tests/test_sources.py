@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from come_distill.data.sources import (
+from come_distill.sources.datasets import (
     LAYOUTS,
     LayoutError,
     Segment,

@@ -14,7 +14,7 @@ from PIL import Image
 from scipy import stats
 from synthetic_cache import make_cache
 
-from come_distill.masks import MERGE_RATIOS
+from come_distill.evaluation.masks import MERGE_RATIOS
 from come_distill.sweep.cli import main
 from come_distill.sweep.grid import Run
 from come_distill.sweep.report import aggregate, ema, loss_curve, t_975, tensorboard_curve

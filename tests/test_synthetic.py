@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from come_distill.data.sources import detect_layout, find_trajectories
-from come_distill.synthetic import (
+from come_distill.sources.datasets import detect_layout, find_trajectories
+from come_distill.demo.synthetic import (
     SKY_DEPTH,
     camera_path,
     generate_dataset,

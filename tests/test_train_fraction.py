@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from come_distill.data.cache_reader import Cache
-from come_distill.data.datamodule import CacheDataModule
+from come_distill.cache.reader import Cache
+from come_distill.training.datamodule import CacheDataModule
 from synthetic_cache import make_cache
 
 

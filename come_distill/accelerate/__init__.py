@@ -4,7 +4,7 @@
 and :mod:`.figures`; depth errors are :func:`.depth.depth_errors` (the paper's Table 2 rule).
 """
 
-from .depth import depth_errors, pixel_mask
-from .run import AccelerateConfig, RunResult, Setup, prepare, run
+from come_distill.accelerate.depth import depth_errors, pixel_mask
+from come_distill.accelerate.run import AccelerateConfig, RunResult, Setup, prepare, run
 
 __all__ = ["AccelerateConfig", "RunResult", "Setup", "depth_errors", "pixel_mask", "prepare", "run"]

@@ -22,16 +22,16 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from ..cache.cli import _count, _image_size
-from ..cli_errors import DEBUG_FLAG, run_command
-from ..masks import MERGE_RATIOS
-from ..merging import MODES
-from .data import SPLIT_CHOICES
-from .depth import DEFAULT_MAX_DEPTH
-from .figures import error_vs_speedup, frames_figure, save_figure
-from .report import aggregate, write_atomic, write_results_csv, write_summary
-from .run import AccelerateConfig, RunResult, Setup, prepare, run
-from .scorers import available
+from come_distill.cache.cli import _count, _image_size
+from come_distill.common.errors import DEBUG_FLAG, run_command
+from come_distill.evaluation.masks import MERGE_RATIOS
+from come_distill.merging import MODES
+from come_distill.accelerate.data import SPLIT_CHOICES
+from come_distill.accelerate.depth import DEFAULT_MAX_DEPTH
+from come_distill.accelerate.figures import error_vs_speedup, frames_figure, save_figure
+from come_distill.accelerate.report import aggregate, write_atomic, write_results_csv, write_summary
+from come_distill.accelerate.run import AccelerateConfig, RunResult, Setup, prepare, run
+from come_distill.accelerate.scorers import available
 
 __all__ = ["main", "write_outputs"]
 

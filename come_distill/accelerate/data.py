@@ -4,7 +4,7 @@ Segments are planned exactly as ``come-cache`` plans them (same layouts, segment
 split and seed), so ``--split test`` is the test split of a cache built from the same data root with the
 same seed. Ground truth is TartanAir's ``depth_left/{frame}_left_depth.npy`` (z-depth, v1 and the
 generated scenes; any camera: ``image_X/NAME.png`` -> ``depth_X/NAME_depth.npy``). It goes through the
-geometry of the images (``come_distill.data.images``: scaled to cover the target size keeping the aspect
+geometry of the images (``come_distill.sources.images``: scaled to cover the target size keeping the aspect
 ratio, then centre-cropped) with nearest-neighbour sampling in place of bicubic, so that no depth is
 blended across an edge; pixel centres map alike, so a depth pixel lies where its image pixel does.
 """
@@ -20,9 +20,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..cache.builder import BuildConfig, plan_segments
-from ..data.images import SegmentFrames, to_unit_float
-from ..data.sources import Segment
+from come_distill.cache.builder import BuildConfig, plan_segments
+from come_distill.sources.images import SegmentFrames, to_unit_float
+from come_distill.sources.datasets import Segment
 
 __all__ = ["SPLIT_CHOICES", "Sample", "cover_crop_depth", "depth_file", "load_sample", "plan"]
 

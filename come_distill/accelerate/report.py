@@ -15,8 +15,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from ..intervals import t_975
-from .depth import PIXEL_SETS
+from come_distill.evaluation.statistics import t_975
+from come_distill.accelerate.depth import PIXEL_SETS
 
 __all__ = [
     "COST_KEYS",

@@ -12,15 +12,15 @@ Presets: :func:`available` (``vggt``, ``vggt-tiny``, ``pi3``, ``pi3-tiny``, ``ma
 ``mapanything-tiny``, ``da3``, ``da3-large``, ``da3-tiny``). Other models plug in through :class:`GenericTeacher`.
 """
 
-from . import presets_trained  # noqa: F401  (registers vggt-tiny-synthetic)
-from .checkpoint import CheckpointError, CheckpointInfo, load_checkpoint
-from .da3 import DA3, DA3Config, DA3Teacher
-from .generic import GenericTeacher
-from .mapanything import MapAnything, MapAnythingConfig, MapAnythingTeacher
-from .pi3 import Pi3, Pi3Config, Pi3Teacher
-from .registry import available, build, register_teacher
-from .teacher import Teacher, TeacherOutput
-from .vggt import VGGT, VGGTConfig, VGGTTeacher
+from come_distill.backbones import presets_trained  # noqa: F401  (registers vggt-tiny-synthetic)
+from come_distill.backbones.checkpoint import CheckpointError, CheckpointInfo, load_checkpoint
+from come_distill.backbones.da3 import DA3, DA3Config, DA3Teacher
+from come_distill.backbones.generic import GenericTeacher
+from come_distill.backbones.mapanything import MapAnything, MapAnythingConfig, MapAnythingTeacher
+from come_distill.backbones.pi3 import Pi3, Pi3Config, Pi3Teacher
+from come_distill.backbones.registry import available, build, register_teacher
+from come_distill.backbones.teacher import Teacher, TeacherOutput
+from come_distill.backbones.vggt import VGGT, VGGTConfig, VGGTTeacher
 
 __all__ = [
     "DA3",

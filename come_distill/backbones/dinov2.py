@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .layers import Block, PatchEmbed, RotaryPositionEmbedding2D
+from come_distill.common.layers import Block, PatchEmbed, RotaryPositionEmbedding2D
 
 __all__ = ["DINOV2_SIZES", "DINOv2"]
 

@@ -20,8 +20,8 @@ from typing import Any
 
 from torch import Tensor, nn
 
-from .checkpoint import CheckpointInfo, file_sha256
-from .teacher import Teacher
+from come_distill.backbones.checkpoint import CheckpointInfo, file_sha256
+from come_distill.backbones.teacher import Teacher
 
 __all__ = ["GenericTeacher"]
 

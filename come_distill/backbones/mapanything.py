@@ -21,12 +21,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .checkpoint import CheckpointError, CheckpointInfo, build_network
-from .dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
-from .dpt import FeatureFusionBlock
-from .layers import Block
-from .registry import register_preset
-from .teacher import Teacher
+from come_distill.backbones.checkpoint import CheckpointError, CheckpointInfo, build_network
+from come_distill.backbones.dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
+from come_distill.backbones.dpt import FeatureFusionBlock
+from come_distill.common.layers import Block
+from come_distill.backbones.registry import register_preset
+from come_distill.backbones.teacher import Teacher
 
 __all__ = [
     "MAPANYTHING_CHECKPOINT",

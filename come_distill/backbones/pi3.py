@@ -21,11 +21,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .checkpoint import CheckpointInfo, build_network
-from .dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
-from .layers import Block, RotaryPositionEmbedding2D, patch_positions
-from .registry import register_preset
-from .teacher import Teacher
+from come_distill.backbones.checkpoint import CheckpointInfo, build_network
+from come_distill.backbones.dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
+from come_distill.common.layers import Block, RotaryPositionEmbedding2D, patch_positions
+from come_distill.backbones.registry import register_preset
+from come_distill.backbones.teacher import Teacher
 
 __all__ = [
     "PI3_CHECKPOINT",

@@ -7,8 +7,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from .registry import register_teacher
-from .vggt import VGGT_TINY, VGGTConfig, VGGTTeacher, build_vggt_teacher
+from come_distill.backbones.registry import register_teacher
+from come_distill.backbones.vggt import VGGT_TINY, VGGTConfig, VGGTTeacher, build_vggt_teacher
 
 __all__ = ["VGGT_TINY_SYNTHETIC_CHECKPOINT", "vggt_tiny_synthetic"]
 

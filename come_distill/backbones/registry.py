@@ -6,7 +6,7 @@ import os
 from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
-from .teacher import Teacher
+from come_distill.backbones.teacher import Teacher
 
 __all__ = ["available", "build", "register_preset", "register_teacher"]
 

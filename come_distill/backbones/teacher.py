@@ -16,7 +16,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .checkpoint import CheckpointInfo
+from come_distill.backbones.checkpoint import CheckpointInfo
 
 __all__ = ["Teacher", "TeacherOutput"]
 

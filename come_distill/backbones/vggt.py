@@ -15,12 +15,12 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .checkpoint import CheckpointInfo, build_network
-from .dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
-from .dpt import DPTHead
-from .layers import Block, RotaryPositionEmbedding2D, patch_positions
-from .registry import register_preset
-from .teacher import Teacher
+from come_distill.backbones.checkpoint import CheckpointInfo, build_network
+from come_distill.backbones.dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
+from come_distill.backbones.dpt import DPTHead
+from come_distill.common.layers import Block, RotaryPositionEmbedding2D, patch_positions
+from come_distill.backbones.registry import register_preset
+from come_distill.backbones.teacher import Teacher
 
 __all__ = ["HEADS", "VGGT", "VGGT_1B_CHECKPOINT", "VGGT_TINY", "Aggregator", "VGGTConfig", "VGGTOutput", "VGGTTeacher"]
 

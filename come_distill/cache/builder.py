@@ -16,13 +16,13 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-from .. import __version__
-from ..backbones import Teacher, build
-from ..cli_errors import UsageError
-from ..data.cache_format import SPLITS, CacheError
-from ..data.cache_writer import CacheWriter, build_lock
-from ..data.images import SegmentFrames, collate_segments, to_unit_float
-from ..data.sources import (
+from come_distill import __version__
+from come_distill.backbones import Teacher, build
+from come_distill.common.errors import UsageError
+from come_distill.cache.format import SPLITS, CacheError
+from come_distill.cache.writer import CacheWriter, build_lock
+from come_distill.sources.images import SegmentFrames, collate_segments, to_unit_float
+from come_distill.sources.datasets import (
     Segment,
     cap_segments,
     detect_layout,
@@ -31,7 +31,7 @@ from ..data.sources import (
     split_by_env,
     split_trajectories,
 )
-from .plan import CachePlan, plan_cache
+from come_distill.cache.plan import CachePlan, plan_cache
 
 __all__ = [
     "BuildConfig",

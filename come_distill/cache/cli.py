@@ -13,12 +13,12 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from ..data.cache_format import FEATURE_DTYPES, FORMATS, TARGETS
-from ..data.cache_reader import Cache
-from ..data.remote import is_url, upload_cache
-from ..cli_errors import DEBUG_FLAG, run_command
-from .builder import BuildConfig, BuildSummary, build_cache, default_workers, plan_build, plan_segments
-from .plan import CachePlan
+from come_distill.cache.format import FEATURE_DTYPES, FORMATS, TARGETS
+from come_distill.cache.reader import Cache
+from come_distill.cache.remote import is_url, upload_cache
+from come_distill.common.errors import DEBUG_FLAG, run_command
+from come_distill.cache.builder import BuildConfig, BuildSummary, build_cache, default_workers, plan_build, plan_segments
+from come_distill.cache.plan import CachePlan
 
 __all__ = ["build_with_progress", "main", "parse_size", "print_plan", "report"]
 

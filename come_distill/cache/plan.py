@@ -21,9 +21,9 @@ from typing import Any, Callable
 import numpy as np
 import webdataset as wds
 
-from ..data.cache_format import confidence_field, feature_field, scale_field
-from ..data.images import default_thumb_size
-from ..data.sources import Segment
+from come_distill.cache.format import confidence_field, feature_field, scale_field
+from come_distill.sources.images import default_thumb_size
+from come_distill.sources.datasets import Segment
 
 __all__ = ["CachePlan", "plan_cache", "sample_arrays", "free_bytes"]
 

@@ -1,1 +1,1 @@
-"""Data: image sources, the feature cache (format, writer, reader) and the training DataModule."""
+"""Old home of the DataModules, kept as aliases for configs that name them; the code is in `come_distill.training`."""

@@ -10,10 +10,10 @@ The building blocks (:func:`merge_tokens`, :func:`split_tokens`, :func:`merged_a
 :func:`run_block`) work on any tokens; ``docs/merging.md`` describes the layout and the switches.
 """
 
-from . import teachers  # noqa: F401  (registers the VGGT and Pi3 runtimes)
-from .attention import BACKENDS, Segments, merged_attention
-from .blocks import run_block
-from .runtime import (
+from come_distill.merging import teachers  # noqa: F401  (registers the VGGT and Pi3 runtimes)
+from come_distill.merging.attention import BACKENDS, Segments, merged_attention
+from come_distill.merging.blocks import run_block
+from come_distill.merging.runtime import (
     MergedOutput,
     Merger,
     MergeSettings,
@@ -24,7 +24,7 @@ from .runtime import (
     run_merged,
     runtime_for,
 )
-from .tokens import MODES, MergedTokens, MergeLayout, merge_layout, merge_tokens, split_tokens
+from come_distill.merging.tokens import MODES, MergedTokens, MergeLayout, merge_layout, merge_tokens, split_tokens
 
 __all__ = [
     "BACKENDS",

@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 if TYPE_CHECKING:
-    from .tokens import MergedTokens
+    from come_distill.merging.tokens import MergedTokens
 
 __all__ = ["BACKENDS", "Segments", "merged_attention", "resolve_backend"]
 

@@ -2,7 +2,7 @@
 
 Norms, MLP and layer scale act per token, so they run on the packed ``[P, C]`` as they are; only the
 attention needs the segments. The block's own modules do all the work (``attn.heads`` / ``attn.output`` of
-:class:`~come_distill.backbones.layers.Attention`), so any :class:`~come_distill.backbones.layers.Block`
+:class:`~come_distill.common.layers.Attention`), so any :class:`~come_distill.common.layers.Block`
 (DINOv2 encoder, VGGT aggregator, Pi3 decoder, whatever MLP it has) runs merged unchanged.
 """
 
@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
-from .attention import merged_attention
-from .tokens import MergedTokens
+from come_distill.merging.attention import merged_attention
+from come_distill.merging.tokens import MergedTokens
 
 __all__ = ["run_block"]
 

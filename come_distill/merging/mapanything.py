@@ -13,10 +13,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..backbones.dinov2 import imagenet_normalize
-from ..backbones.mapanything import MapAnything, view_position
-from .runtime import Merger
-from .tokens import MergedTokens, MergeLayout
+from come_distill.backbones.dinov2 import imagenet_normalize
+from come_distill.backbones.mapanything import MapAnything, view_position
+from come_distill.merging.runtime import Merger
+from come_distill.merging.tokens import MergedTokens, MergeLayout
 
 __all__ = ["SequenceLayout", "dense_mapanything", "merged_mapanything", "with_sequence_tokens"]
 

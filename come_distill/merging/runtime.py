@@ -2,7 +2,7 @@
 
 Each teacher model class registers a merged forward and a dense one (:func:`register_runtime`); the merged
 forward gets a :class:`Merger`, which scores the layer-L patches, builds the mask with
-:func:`come_distill.masks.merge_mask` and packs the tokens, and runs blocks and splits with the settings.
+:func:`come_distill.evaluation.masks.merge_mask` and packs the tokens, and runs blocks and splits with the settings.
 """
 
 from __future__ import annotations
@@ -14,11 +14,11 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..backbones.teacher import Teacher
-from ..masks import expand_mask_to_patches, merge_mask
-from .attention import BACKENDS
-from .blocks import run_block
-from .tokens import MODES, MergedTokens, positive_pair, merge_tokens, split_tokens
+from come_distill.backbones.teacher import Teacher
+from come_distill.evaluation.masks import expand_mask_to_patches, merge_mask
+from come_distill.merging.attention import BACKENDS
+from come_distill.merging.blocks import run_block
+from come_distill.merging.tokens import MODES, MergedTokens, positive_pair, merge_tokens, split_tokens
 
 __all__ = [
     "DenseForward",

@@ -12,14 +12,14 @@ from itertools import islice
 import torch
 from torch import Tensor, nn
 
-from ..backbones.da3 import DA3
-from ..backbones.dinov2 import DINOv2, imagenet_normalize
-from ..backbones.mapanything import MapAnything
-from ..backbones.pi3 import Pi3
-from ..backbones.vggt import VGGT
-from .mapanything import dense_mapanything, merged_mapanything
-from .runtime import Merger, register_runtime
-from .tokens import MergedTokens
+from come_distill.backbones.da3 import DA3
+from come_distill.backbones.dinov2 import DINOv2, imagenet_normalize
+from come_distill.backbones.mapanything import MapAnything
+from come_distill.backbones.pi3 import Pi3
+from come_distill.backbones.vggt import VGGT
+from come_distill.merging.mapanything import dense_mapanything, merged_mapanything
+from come_distill.merging.runtime import Merger, register_runtime
+from come_distill.merging.tokens import MergedTokens
 
 __all__ = ["dense_da3", "dense_pi3", "dense_vggt", "merged_da3", "merged_pi3", "merged_vggt"]
 

@@ -17,11 +17,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..cli_errors import run_command
-from ..data.cache_reader import Cache
-from ..evaluate import evaluate_baselines, format_table
-from ..masks import MERGE_RATIOS
-from .grid import (
+from come_distill.common.errors import run_command
+from come_distill.cache.reader import Cache
+from come_distill.evaluation.evaluate import evaluate_baselines, format_table
+from come_distill.evaluation.masks import MERGE_RATIOS
+from come_distill.sweep.grid import (
     GROUP_KEY,
     Run,
     SweepError,
@@ -34,11 +34,11 @@ from .grid import (
     parse_group,
     split_values,
 )
-from .downstream import add_downstream
-from .report import Entry, aggregate, plot_iou_vs_p, plot_loss_curves, write_results_csv, write_summary
-from .runner import LOG, Outcome, command, execute, plan
-from .scoring import SPLIT, baseline_rows, run_metrics
-from .worker import read_result
+from come_distill.sweep.downstream import add_downstream
+from come_distill.sweep.report import Entry, aggregate, plot_iou_vs_p, plot_loss_curves, write_results_csv, write_summary
+from come_distill.sweep.runner import LOG, Outcome, command, execute, plan
+from come_distill.sweep.scoring import SPLIT, baseline_rows, run_metrics
+from come_distill.sweep.worker import read_result
 
 __all__ = ["main"]
 

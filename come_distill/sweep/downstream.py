@@ -20,13 +20,13 @@ import torch
 from matplotlib.figure import Figure
 from torchmetrics.functional import spearman_corrcoef
 
-from ..accelerate.report import aggregate
-from ..accelerate.run import AccelerateConfig, prepare, run
-from ..accelerate.figures import save_figure
-from ..data.cache_reader import Cache
-from ..data.sources import LAYOUTS
-from .report import Entry
-from .scoring import SPLIT
+from come_distill.accelerate.report import aggregate
+from come_distill.accelerate.run import AccelerateConfig, prepare, run
+from come_distill.accelerate.figures import save_figure
+from come_distill.cache.reader import Cache
+from come_distill.sources.datasets import LAYOUTS
+from come_distill.sweep.report import Entry
+from come_distill.sweep.scoring import SPLIT
 
 __all__ = ["COLUMNS", "RATIO", "GROUP", "accelerate_config", "add_downstream", "downstream_metrics"]
 

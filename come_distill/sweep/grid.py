@@ -16,7 +16,7 @@ import yaml
 from jsonargparse import Namespace
 from lightning.pytorch.cli import LightningArgumentParser
 
-from ..training.cli import DistillCLI, come_train
+from come_distill.training.cli import DistillCLI, come_train
 
 __all__ = [
     "GROUP_KEY",

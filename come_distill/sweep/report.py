@@ -23,10 +23,10 @@ from matplotlib.container import ErrorbarContainer
 from matplotlib.figure import Figure
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from ..intervals import UNIT_RANGE, t_975, t_interval
-from ..training.loss_record import read_loss_records
-from .grid import Run, parse_group
-from .runner import LOG
+from come_distill.evaluation.statistics import UNIT_RANGE, t_975, t_interval
+from come_distill.training.loss_record import read_loss_records
+from come_distill.sweep.grid import Run, parse_group
+from come_distill.sweep.runner import LOG
 
 __all__ = [
     "EMA_WEIGHT",

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .grid import Run, SweepError
-from .worker import FINGERPRINT_ENV, read_result
+from come_distill.sweep.grid import Run, SweepError
+from come_distill.sweep.worker import FINGERPRINT_ENV, read_result
 
 __all__ = ["LOG", "Outcome", "command", "execute", "plan"]
 

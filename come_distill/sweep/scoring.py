@@ -8,10 +8,10 @@ from typing import Any
 
 import torch
 
-from ..data.cache_reader import Cache
-from ..evaluate import BASELINE_LABELS, BASELINES, evaluate_baselines, evaluate_scorer, predictor_scorer
-from ..export import load_predictor
-from .grid import Run, format_group
+from come_distill.cache.reader import Cache
+from come_distill.evaluation.evaluate import BASELINE_LABELS, BASELINES, evaluate_baselines, evaluate_scorer, predictor_scorer
+from come_distill.export.cli import load_predictor
+from come_distill.sweep.grid import Run, format_group
 
 __all__ = ["FEATURE_BASELINES", "SPLIT", "baseline_rows", "evaluate_checkpoint", "run_metrics"]
 

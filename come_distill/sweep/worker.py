@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..training.cli import come_train
+from come_distill.training.cli import come_train
 
 __all__ = ["FINGERPRINT_ENV", "RESULT", "main", "read_result", "train_and_test"]
 

@@ -10,7 +10,7 @@ from typing import Any
 
 import torch
 
-from ..cli_errors import UsageError
+from come_distill.common.errors import UsageError
 
 __all__ = ["CACHE_KEYS", "check_matches_cache", "read_checkpoint", "resolve_ckpt_path", "resumed_dirpath"]
 

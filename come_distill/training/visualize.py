@@ -10,7 +10,7 @@ from lightning.pytorch.loggers import Logger, MLFlowLogger, TensorBoardLogger, W
 from PIL import Image, ImageDraw
 from torch import Tensor
 
-from ..masks import expand_mask_to_patches, iou, merge_mask
+from come_distill.evaluation.masks import expand_mask_to_patches, iou, merge_mask
 
 __all__ = ["labelled_panels", "log_image", "merge_mask_grid", "overlay_mask"]
 

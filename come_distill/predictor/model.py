@@ -17,7 +17,7 @@ import torch
 from huggingface_hub import PyTorchModelHubMixin
 from torch import Tensor, nn
 
-from .backbones.layers import Block
+from come_distill.common.layers import Block
 
 COME_LOSS_NAMES = {"ranking": "pairwise-rank", "mse": "mse"}
 """Project loss name -> the ``loss_function`` value the reference runtime understands."""

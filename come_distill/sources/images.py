@@ -19,7 +19,7 @@ import torch
 from PIL import Image
 from torch.utils.data import Dataset
 
-from come_distill.data.sources import Segment
+from come_distill.sources.datasets import Segment
 
 RESAMPLE = Image.Resampling.BICUBIC
 THUMB_PX_PER_PATCH = 4

@@ -10,7 +10,7 @@ from pathlib import Path
 
 __all__ = ["CONFIG_DIR", "config_names", "resolve_config", "resolve_config_args"]
 
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
 
 def config_names() -> list[str]:

@@ -9,7 +9,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from .cache_format import MANIFEST, CacheError, read_manifest, sha256_stream
+from come_distill.cache.format import MANIFEST, CacheError, read_manifest, sha256_stream
 
 # The package that gives fsspec each common scheme, for the error when it is missing.
 _BACKENDS = {

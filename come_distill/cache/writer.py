@@ -19,7 +19,7 @@ import h5py
 import numpy as np
 import webdataset as wds
 
-from .cache_format import (
+from come_distill.cache.format import (
     FEATURE_DTYPES,
     FORMATS,
     MANIFEST,

@@ -21,8 +21,8 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
-from .cli_errors import run_command
-from .predictor import (
+from come_distill.common.errors import run_command
+from come_distill.predictor import (
     COME_EXTRA_KEYS,
     COME_LOSS_NAMES,
     COME_TARGETS,

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .masks import activate
+from come_distill.evaluation.masks import activate
 
 Loss = Callable[..., Tensor]
 LOSSES: dict[str, Loss] = {}

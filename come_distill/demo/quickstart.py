@@ -7,14 +7,14 @@ from pathlib import Path
 
 from rich.console import Console
 
-from .cache.builder import BuildConfig
-from .cache.cli import build_with_progress, report
-from .config_files import resolve_config
-from .data.datamodule import CacheDataModule
-from .evaluate import evaluate_baselines, format_table
-from .synthetic import ENV_NAMES, generate_dataset
-from .training.cli import DistillCLI
-from .training.module import DistillModule
+from come_distill.cache.builder import BuildConfig
+from come_distill.cache.cli import build_with_progress, report
+from come_distill.common.configs import resolve_config
+from come_distill.training.datamodule import CacheDataModule
+from come_distill.evaluation.evaluate import evaluate_baselines, format_table
+from come_distill.demo.synthetic import ENV_NAMES, generate_dataset
+from come_distill.training.cli import DistillCLI
+from come_distill.training.module import DistillModule
 
 __all__ = ["main"]
 

@@ -20,15 +20,15 @@ from matplotlib import colormaps
 from PIL import Image
 from rich.progress import Progress
 
-from .backbones import build
-from .cache.builder import pool_per_patch
-from .cli_errors import UsageError, run_command
-from .data.images import load_rgb, preprocess
-from .data.sources import IMAGE_SUFFIXES
-from .export import load_predictor
-from .masks import activate, expand_mask_to_patches, iou, merge_mask
-from .sweep.grid import parse_group
-from .training.visualize import labelled_panels, overlay_mask
+from come_distill.backbones import build
+from come_distill.cache.builder import pool_per_patch
+from come_distill.common.errors import UsageError, run_command
+from come_distill.sources.images import load_rgb, preprocess
+from come_distill.sources.datasets import IMAGE_SUFFIXES
+from come_distill.export.cli import load_predictor
+from come_distill.evaluation.masks import activate, expand_mask_to_patches, iou, merge_mask
+from come_distill.sweep.grid import parse_group
+from come_distill.training.visualize import labelled_panels, overlay_mask
 
 __all__ = ["main", "render_segment"]
 

@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
-from . import remote
-from .cache_format import (
+from come_distill.cache import remote
+from come_distill.cache.format import (
     MANIFEST,
     CacheError,
     CorruptShardError,

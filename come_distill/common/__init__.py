@@ -1,0 +1,1 @@
+"""Neutral helpers every stage may import and that import no stage: errors, shipped configs, layers."""

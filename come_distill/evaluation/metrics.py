@@ -1,0 +1,77 @@
+"""torchmetrics Metrics: merge-mask IoU against the teacher at each merge ratio, and per-segment Spearman."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+from torchmetrics import Metric
+from torchmetrics.functional import spearman_corrcoef
+from torchmetrics.utilities import dim_zero_cat
+
+from come_distill.evaluation.statistics import Z_95, t_interval
+from come_distill.evaluation.masks import MERGE_RATIOS, iou, merge_mask
+
+__all__ = ["Z_95", "MergeMaskIoU", "SegmentSpearman"]
+
+
+class MergeMaskIoU(Metric):
+    """Per-segment IoU of the predicted and the teacher merge masks for each ratio p, mean and 95% CI over segments.
+
+    Both masks come from `masks.merge_mask`, so both inputs are activated scores: a predictor's raw
+    scores through `masks.activate`, the teacher's pooled confidence as cached.
+
+    ``compute()`` returns ``iou@{p}`` (mean over segments), ``iou@{p}_ci_low`` / ``_ci_high`` (the project's
+    interval, `intervals.t_interval`: mean ± t_{0.975, n-1} · s / √n, clipped to [0, 1] as an IoU is; zero
+    width when n = 1) and ``iou_mean`` (the mean over p of ``iou@{p}``).
+    """
+
+    is_differentiable = False
+    higher_is_better = True
+    full_state_update = False
+
+    def __init__(self, ratios: tuple[float, ...] = MERGE_RATIOS, group: tuple[int, int] = (3, 3), **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.ratios = tuple(ratios)
+        self.group = tuple(group)
+        self.add_state("ious", default=[], dist_reduce_fx="cat")
+
+    def update(self, pred_scores: Tensor, target_conf: Tensor) -> None:
+        """Add the segments of a batch: predicted activated scores and teacher confidence, [B, S, h, w] each."""
+        masks = [(merge_mask(pred_scores, p, self.group), merge_mask(target_conf, p, self.group)) for p in self.ratios]
+        self.ious.append(torch.stack([iou(pred, target) for pred, target in masks], dim=1))
+
+    def compute(self) -> dict[str, Tensor]:
+        """Mean, CI bounds per ratio and the mean over ratios."""
+        ious = dim_zero_cat(self.ious)  # [n, len(ratios)]
+        mean, low, high = t_interval(ious)
+        out: dict[str, Tensor] = {}
+        for i, p in enumerate(self.ratios):
+            out[f"iou@{p:g}"] = mean[i]
+            out[f"iou@{p:g}_ci_low"] = low[i]
+            out[f"iou@{p:g}_ci_high"] = high[i]
+        out["iou_mean"] = mean.mean()
+        return out
+
+
+class SegmentSpearman(Metric):
+    """Spearman rank correlation between scores and targets within each segment, averaged over segments.
+
+    A segment whose scores or targets are constant counts as 0 (torchmetrics' convention, with a warning).
+    """
+
+    is_differentiable = False
+    higher_is_better = True
+    full_state_update = False
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.add_state("rho", default=[], dist_reduce_fx="cat")
+
+    def update(self, preds: Tensor, target: Tensor) -> None:
+        """Add the segments of a batch, [B, ...] each (one row per segment)."""
+        rho = spearman_corrcoef(preds.flatten(1).T.float(), target.flatten(1).T.float())
+        self.rho.append(rho.reshape(-1))
+
+    def compute(self) -> Tensor:
+        """Mean per-segment Spearman correlation."""
+        return dim_zero_cat(self.rho).mean()
