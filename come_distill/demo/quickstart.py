@@ -11,7 +11,8 @@ from come_distill.cache.builder import BuildConfig
 from come_distill.cache.cli import build_with_progress, report
 from come_distill.common.configs import resolve_config
 from come_distill.training.datamodule import CacheDataModule
-from come_distill.evaluation.evaluate import evaluate_baselines, format_table
+from come_distill.evaluation.evaluate import evaluate_baselines
+from come_distill.evaluation.tables import format_table
 from come_distill.demo.synthetic import ENV_NAMES, generate_dataset
 from come_distill.training.cli import DistillCLI
 from come_distill.training.module import DistillModule

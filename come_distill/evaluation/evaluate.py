@@ -21,8 +21,7 @@ from come_distill.evaluation.masks import MERGE_RATIOS, activate
 from come_distill.evaluation.metrics import MergeMaskIoU, SegmentSpearman
 
 __all__ = [
-    "BASELINES", "BASELINE_LABELS", "Scorer", "evaluate_scorer", "evaluate_baselines", "format_table",
-    "predictor_scorer",
+    "BASELINES", "BASELINE_LABELS", "Scorer", "evaluate_scorer", "evaluate_baselines", "predictor_scorer",
 ]
 
 Scorer = Callable[[Tensor, Tensor], Tensor]
@@ -90,12 +89,3 @@ def evaluate_baselines(
     layer = cache.check_layer(layer)
     return {name: evaluate_scorer(cache, split, layer, target, BASELINES[name](seed), ratios, group) for name in names}
 
-
-def format_table(rows: dict[str, dict[str, float]], ratios: tuple[float, ...] = MERGE_RATIOS) -> str:
-    """A Markdown table: one row per scorer (baselines by their label), IoU at each ratio, mean IoU and Spearman."""
-    head = ["scorer", *(f"IoU@{p:g}" for p in ratios), "mean IoU", "Spearman"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for name, m in rows.items():
-        cells = [f"{m[f'iou@{p:g}']:.3f}" for p in ratios] + [f"{m['iou_mean']:.3f}", f"{m['spearman']:.3f}"]
-        lines.append("| " + " | ".join([BASELINE_LABELS.get(name, name), *cells]) + " |")
-    return "\n".join(lines)

@@ -19,7 +19,8 @@ from typing import Any
 
 from come_distill.common.errors import run_command
 from come_distill.cache.reader import Cache
-from come_distill.evaluation.evaluate import evaluate_baselines, format_table
+from come_distill.evaluation.evaluate import evaluate_baselines
+from come_distill.evaluation.tables import format_table
 from come_distill.evaluation.masks import MERGE_RATIOS
 from come_distill.sweep.grid import (
     GROUP_KEY,
