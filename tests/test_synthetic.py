@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import importlib.util
 from pathlib import Path
@@ -19,6 +20,7 @@ from come_distill.demo.synthetic import (
     rotation_matrix,
 )
 
+PACKAGE = Path(__file__).resolve().parents[1] / "come_distill" / "demo" / "synthetic"
 ENVS = ("abandonedfactory", "neighborhood", "seasidetown")
 SIZE = (120, 160)
 FRAMES = 8
@@ -162,3 +164,14 @@ def test_cli(tmp_path, capsys):
         "neighborhood/Hard/P000",
     ]
     assert Image.open(tmp_path / "neighborhood/Hard/P000/image_left/000001_left.png").size == (64, 48)
+
+
+@pytest.mark.parametrize(
+    ("module", "allowed"),
+    [("texture", set()), ("scene", {"texture"}), ("render", {"scene", "texture"}), ("dataset", {"render", "scene"})],
+)
+def test_modules_import_one_way(module, allowed):
+    """dataset -> render -> scene -> texture: no module reaches back up the chain."""
+    tree = ast.parse((PACKAGE / f"{module}.py").read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    assert {m.rsplit(".", 1)[1] for m in imported if m.startswith("come_distill.")} == allowed

@@ -1,0 +1,63 @@
+"""The TartanAir-v1-layout dataset writer: rendered trajectories as images, depth maps and ``pose_left.txt``.
+
+``pose_left.txt`` has one line ``tx ty tz qx qy qz qw`` per frame (camera position and
+orientation in the NED world). Everything is a pure function of the seed, so two runs
+write the same bytes.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from come_distill.demo.synthetic.render import render
+from come_distill.demo.synthetic.scene import ENV_NAMES, MAX_SPEED, camera_path, make_scene, rotation_matrix, seeded_rng
+
+DIFFICULTIES: tuple[str, ...] = ("Easy", "Hard")
+
+
+def generate_dataset(
+    root: str | os.PathLike[str],
+    envs: Sequence[str] = ENV_NAMES[:3],
+    trajectories_per_env: int = 2,
+    frames: int = 24,
+    size: tuple[int, int] = (480, 640),
+    difficulties: Sequence[str] = ("Easy",),
+    seed: int = 0,
+) -> list[Path]:
+    """Render ``{root}/{env}/{difficulty}/P###/`` trajectories (images, depth, poses); returns their folders.
+
+    ``size`` is (H, W). The same arguments write the same bytes.
+    """
+    height, width = size
+    if height < 1 or width < 1 or frames < 1 or trajectories_per_env < 1 or seed < 0:
+        raise ValueError("size, frames and trajectories_per_env must be positive and seed non-negative")
+    bad = [e for e in envs if not e or "/" in e or e.startswith(".")] + [
+        d for d in difficulties if d not in DIFFICULTIES
+    ]
+    if bad or len(set(envs)) != len(envs):
+        raise ValueError(
+            f"envs must be distinct folder names and difficulties among {DIFFICULTIES}; bad: {bad or 'duplicates'}"
+        )
+    extent = (frames - 1) * MAX_SPEED
+    written = []
+    for env in envs:
+        scene = make_scene(env, seed, extent)
+        for difficulty in difficulties:
+            for index in range(trajectories_per_env):
+                folder = Path(root) / env / difficulty / f"P{index:03d}"
+                (folder / "image_left").mkdir(parents=True, exist_ok=True)
+                (folder / "depth_left").mkdir(exist_ok=True)
+                poses = camera_path(frames, extent, seeded_rng(seed, env, difficulty, index), hard=difficulty == "Hard")
+                for frame, pose in enumerate(poses):
+                    rgb, depth = render(scene, pose[:3], rotation_matrix(pose[3:]), (height, width))
+                    Image.fromarray(rgb).save(folder / "image_left" / f"{frame:06d}_left.png", compress_level=1)
+                    np.save(folder / "depth_left" / f"{frame:06d}_left_depth.npy", depth)
+                lines = (" ".join(f"{v:.8e}" for v in pose) for pose in poses)
+                (folder / "pose_left.txt").write_text("\n".join(lines) + "\n")
+                written.append(folder)
+    return written
