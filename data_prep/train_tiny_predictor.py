@@ -4,7 +4,7 @@ The recipe is the quick start's, on scenes of their own: ``generate_dataset`` en
 (seed 0, an Easy and a Hard trajectory each, rendered at 299x224 so the model input is a pure centre
 crop), ``come-cache --model vggt-tiny-synthetic --layer 4 --segment-length 8`` (split 0.8/0.1/0.1 by
 trajectory), ``come-train fit --config configs/tiny.yaml``, ``come-train test`` on the best checkpoint
-(``val/iou@0.5``), and the best checkpoint exported with ``come_distill.export.cli.save_safetensors``.
+(``val/iou@0.5``), and the best checkpoint exported with ``come_distill.predictor.io.save_safetensors``.
 It prints what ``checkpoints/README.md`` records: the sha256, the data, the steps and the test metrics.
 
 Usage::
@@ -27,7 +27,7 @@ import torch  # noqa: E402
 
 from come_distill.accelerate.scorers import TINY_PREDICTOR  # noqa: E402
 from come_distill.cache.builder import BuildConfig, build_cache  # noqa: E402
-from come_distill.export.cli import load_predictor, save_safetensors  # noqa: E402
+from come_distill.predictor.io import load_predictor, save_safetensors  # noqa: E402
 from come_distill.demo.quickstart import DEFAULT_CONFIG, LAYER  # noqa: E402
 from come_distill.demo.synthetic import generate_dataset  # noqa: E402
 from come_distill.training.cli import come_train  # noqa: E402

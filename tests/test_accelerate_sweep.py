@@ -12,7 +12,7 @@ import torch
 
 from come_distill.accelerate.scorers import TINY_PREDICTOR as PREDICTOR
 from come_distill.cache.builder import BuildConfig, build_cache
-from come_distill.export.cli import save_safetensors
+from come_distill.predictor.io import save_safetensors
 from come_distill.predictor import ConfidencePredictor
 from come_distill.sweep import cli, downstream
 from come_distill.sweep.grid import Run

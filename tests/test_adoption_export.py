@@ -7,7 +7,8 @@ import json
 import pytest
 import torch
 
-from come_distill.export.cli import DEPLOY_NAMES, ONNX_OPSET, export, run_deployable
+from come_distill.export.cli import export
+from come_distill.export.deploy import DEPLOY_NAMES, ONNX_OPSET, run_deployable
 from come_distill.predictor import ConfidencePredictor
 
 INFO = {"backbone": "vggt", "teacher_sha256": "cd" * 32, "layer": 15}
@@ -56,6 +57,6 @@ def test_onnx_graph_is_valid_dynamic_and_matches_eager(tmp_path, model):
 
 
 def test_an_export_that_differs_from_eager_is_refused(tmp_path, model, monkeypatch):
-    monkeypatch.setattr("come_distill.export.cli.run_deployable", lambda path, features: torch.zeros(1))
+    monkeypatch.setattr("come_distill.export.deploy.run_deployable", lambda path, features: torch.zeros(1))
     with pytest.raises(RuntimeError, match="differs from the eager predictor"):
         export(model, INFO, "torchscript", tmp_path)

@@ -11,7 +11,8 @@ import torch
 
 from come_distill.backbones import build
 from come_distill.backbones.checkpoint import CheckpointError, resolve_checkpoint
-from come_distill.export.cli import INFO_KEYS, load_predictor, main
+from come_distill.export.cli import main
+from come_distill.predictor.io import INFO_KEYS, load_predictor
 from come_distill.predictor import ConfidencePredictor
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -9,7 +9,8 @@ from reference import reference_file
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from come_distill.export.cli import INFO_KEYS, PREDICTOR_KEYS, SAFETENSORS_NAME, load_predictor, main
+from come_distill.export.cli import SAFETENSORS_NAME, main
+from come_distill.predictor.io import INFO_KEYS, PREDICTOR_KEYS, load_predictor
 from come_distill.predictor import ConfidencePredictor
 
 HPARAMS = dict(

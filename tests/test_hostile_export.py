@@ -8,9 +8,10 @@ import pickle
 import pytest
 import torch
 
-from come_distill.export.cli import export, load_predictor, save_safetensors
+from come_distill.export.cli import export
 from come_distill.export.cli import main as come_export
 from come_distill.predictor import ConfidencePredictor
+from come_distill.predictor.io import load_predictor, save_safetensors
 from come_distill.training.cli import main as come_train
 from synthetic_cache import make_cache
 

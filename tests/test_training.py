@@ -19,7 +19,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from come_distill.evaluation.baselines import random_scores
 from come_distill.cache.reader import Cache, SegmentStream
-from come_distill.export.cli import load_predictor
+from come_distill.predictor.io import load_predictor
 from come_distill.export.cli import main as come_export
 from come_distill.evaluation.masks import MERGE_RATIOS, activate, merge_mask
 from come_distill.evaluation.metrics import MergeMaskIoU

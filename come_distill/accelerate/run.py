@@ -21,7 +21,7 @@ from torch import Tensor
 from come_distill.backbones import Pi3, Teacher, build
 from come_distill.cache.builder import pool_per_patch, resolve_device
 from come_distill.sources.datasets import Segment
-from come_distill.export.cli import load_predictor
+from come_distill.predictor.io import load_predictor
 from come_distill.evaluation.masks import MERGE_RATIOS
 from come_distill.merging import MergeSettings, run_dense, run_merged
 from come_distill.predictor import ConfidencePredictor

@@ -25,7 +25,7 @@ from come_distill.cache.builder import pool_per_patch
 from come_distill.common.errors import UsageError, run_command
 from come_distill.sources.images import load_rgb, preprocess
 from come_distill.sources.datasets import IMAGE_SUFFIXES
-from come_distill.export.cli import load_predictor
+from come_distill.predictor.io import load_predictor
 from come_distill.evaluation.masks import activate, expand_mask_to_patches, iou, merge_mask
 from come_distill.sweep.grid import parse_group
 from come_distill.training.visualize import labelled_panels, overlay_mask

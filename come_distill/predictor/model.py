@@ -67,7 +67,7 @@ scores = expp1(predictor(features))  # features [B, S, h, w, C] of the layer abo
 
 The teacher's weights have their own licence (several are non-commercial); read its model card.
 """
-"""Model card of ``save_pretrained`` (Jinja); its fields are the export info (``export.INFO_KEYS``)."""
+"""Model card of ``save_pretrained`` (Jinja); its fields are the run info (``predictor.io.INFO_KEYS``)."""
 
 
 def expp1(scores: Tensor) -> Tensor:
