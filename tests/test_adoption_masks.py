@@ -16,7 +16,7 @@ from come_distill.predictor.io import save_safetensors
 from come_distill.evaluation.masks import activate, expand_mask_to_patches, iou, merge_mask
 from come_distill.evaluation.masks_cli import main
 from come_distill.predictor import ConfidencePredictor
-from come_distill.training.visualize import LABEL_HEIGHT, overlay_mask
+from come_distill.evaluation.pictures import LABEL_HEIGHT, overlay_mask
 
 SIZE = 112  # 8 x 8 patches of 14 px
 

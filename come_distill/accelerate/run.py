@@ -29,7 +29,7 @@ from come_distill.accelerate.cost import count_flops, interleaved, paired_ratio
 from come_distill.accelerate.data import Sample, load_sample, plan
 from come_distill.accelerate.depth import DEFAULT_MAX_DEPTH, depth_errors, pixel_mask
 from come_distill.accelerate.figures import FrameView
-from come_distill.accelerate.report import format_group
+from come_distill.evaluation.masks import format_group
 from come_distill.accelerate.scorers import PREDICTOR, SegmentScorer, available, make_scorer
 from come_distill.accelerate.theory import theoretical_flops
 

@@ -8,6 +8,9 @@ pooled confidence and a baseline's own score are used as they are.
 
 from __future__ import annotations
 
+import re
+from collections.abc import Sequence
+
 import torch
 from torch import Tensor
 
@@ -76,3 +79,16 @@ def expand_mask_to_patches(mask: Tensor, grid: tuple[int, int], group: tuple[int
     out = mask.new_zeros((*mask.shape[:-2], h, w))
     out[..., : patches.shape[-2], : patches.shape[-1]] = patches
     return out
+
+
+def parse_group(text: str) -> tuple[int, int]:
+    """`3x3` (or `[3, 3]`) -> (3, 3): a merge group size as the commands take it."""
+    match = re.fullmatch(r"\s*\[?\s*(\d+)\s*[x,]\s*(\d+)\s*\]?\s*", text)
+    if not match or min(int(match[1]), int(match[2])) < 1:
+        raise ValueError(f"group {text!r} is not of the form AxB (e.g. 3x3)")
+    return int(match[1]), int(match[2])
+
+
+def format_group(group: Sequence[int]) -> str:
+    """(3, 3) -> `3x3`."""
+    return f"{group[0]}x{group[1]}"

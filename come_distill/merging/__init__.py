@@ -11,8 +11,9 @@ The building blocks (:func:`merge_tokens`, :func:`split_tokens`, :func:`merged_a
 """
 
 from come_distill.merging import teachers  # noqa: F401  (registers the VGGT and Pi3 runtimes)
-from come_distill.merging.attention import BACKENDS, Segments, merged_attention
+from come_distill.merging.attention import BACKENDS, merged_attention
 from come_distill.merging.blocks import run_block
+from come_distill.merging.segments import Segments
 from come_distill.merging.runtime import (
     MergedOutput,
     Merger,

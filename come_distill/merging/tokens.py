@@ -15,7 +15,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from come_distill.merging.attention import Segments
+from come_distill.merging.segments import Segments
 
 __all__ = ["MODES", "MergeLayout", "MergedTokens", "merge_layout", "merge_tokens", "split_tokens"]
 
