@@ -26,8 +26,7 @@ from come_distill.common.errors import UsageError, run_command
 from come_distill.sources.images import load_rgb, preprocess
 from come_distill.sources.datasets import IMAGE_SUFFIXES
 from come_distill.predictor.io import load_predictor
-from come_distill.evaluation.masks import activate, expand_mask_to_patches, iou, merge_mask
-from come_distill.sweep.grid import parse_group
+from come_distill.evaluation.masks import activate, expand_mask_to_patches, iou, merge_mask, parse_group
 from come_distill.evaluation.pictures import labelled_panels, overlay_mask
 
 __all__ = ["main", "render_segment"]
