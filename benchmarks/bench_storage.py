@@ -24,7 +24,8 @@ from common import Result, main, write_learnable_cache
 
 from come_distill.cache.builder import BuildConfig, build_cache
 from come_distill.cache.format import FORMATS
-from come_distill.cache.reader import Cache, SegmentStream
+from come_distill.cache.reader import Cache
+from come_distill.cache.stream import SegmentStream
 from come_distill.training.datamodule import CacheDataModule
 from come_distill.evaluation.evaluate import evaluate_scorer
 from come_distill.training.cli import DistillCLI

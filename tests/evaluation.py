@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from come_distill.cache.reader import Cache, SegmentStream
+from come_distill.cache.reader import Cache
+from come_distill.cache.stream import SegmentStream
 from come_distill.evaluation.masks import activate
 from come_distill.evaluation.metrics import MergeMaskIoU
 

@@ -3,32 +3,34 @@ writer), and small generated TartanAir-layout datasets."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from come_distill.cache.format import CacheSettings
 from come_distill.cache.writer import CacheWriter
 from come_distill.demo.synthetic import generate_dataset
 
 GRID = (9, 12)
 
 
-def header(fmt: str = "wds", dim: int = 16, segment_length: int = 4, layers=(4,), targets=("depth",)) -> dict:
+def header(fmt: str = "wds", dim: int = 16, segment_length: int = 4, layers=(4,), targets=("depth",)) -> CacheSettings:
     """Manifest settings of a small synthetic cache."""
-    return {
-        "backbone": {"name": "synthetic", "config": {"dim": dim}, "checkpoint": None, "checkpoint_sha256": None},
-        "layers": list(layers),
-        "feature_dim": dim,
-        "patch_size": 14,
-        "image_size": [GRID[0] * 14, GRID[1] * 14],
-        "grid": list(GRID),
-        "targets": list(targets),
-        "feature_dtype": "float16",
-        "segment_length": segment_length,
-        "frame_step": 1,
-        "format": fmt,
-        "source": {"dataset": "synthetic", "root": None},
-    }
+    return CacheSettings(
+        backbone={"name": "synthetic", "config": {"dim": dim}, "checkpoint": None, "checkpoint_sha256": None},
+        layers=tuple(layers),
+        feature_dim=dim,
+        patch_size=14,
+        image_size=(GRID[0] * 14, GRID[1] * 14),
+        grid=GRID,
+        targets=tuple(targets),
+        feature_dtype="float16",
+        segment_length=segment_length,
+        frame_step=1,
+        format=fmt,
+        source={"dataset": "synthetic", "root": None},
+    )
 
 
 def segment(rng: np.random.Generator, direction: np.ndarray, segment_length: int, layers, targets):
@@ -52,7 +54,7 @@ def make_cache(root: Path, fmt: str = "wds", counts=None, dim: int = 16, segment
     counts = counts or {"train": 48, "val": 12, "test": 12}
     rng = np.random.default_rng(seed)
     direction = rng.standard_normal(dim).astype(np.float32) / np.sqrt(dim)
-    settings = {**header(fmt, dim, segment_length, layers, targets), "feature_dtype": feature_dtype}
+    settings = replace(header(fmt, dim, segment_length, layers, targets), feature_dtype=feature_dtype)
     with CacheWriter(root, settings, shard_bytes=shard_bytes) as w:
         for split, n in counts.items():
             for i in range(n):

@@ -289,7 +289,8 @@ def test_cache_and_a_short_training_on_da3_tiny(tmp_path) -> None:
     """come-cache with da3-tiny writes its layer features and pooled depth_conf; come-train fits on them."""
     from come_distill.cache.builder import BuildConfig, build_cache, plan_segments
     from come_distill.cache.format import read_manifest
-    from come_distill.cache.reader import Cache, read_shard
+    from come_distill.cache.reader import Cache
+    from come_distill.cache.shards import read_shard
     from come_distill.sources.images import SegmentFrames, to_unit_float
     from reference import patch_means
     from synthetic_cache import small_tartanair

@@ -18,7 +18,8 @@ from come_distill.backbones import CheckpointError, MapAnything, MapAnythingConf
 from come_distill.backbones.mapanything import MAPANYTHING_CHECKPOINT, MAPANYTHING_TINY, canonical_name
 from come_distill.cache.builder import BuildConfig, build_cache, plan_segments
 from come_distill.cache.format import read_manifest
-from come_distill.cache.reader import Cache, read_shard
+from come_distill.cache.reader import Cache
+from come_distill.cache.shards import read_shard
 from come_distill.training.datamodule import CacheDataModule
 from come_distill.sources.images import SegmentFrames, to_unit_float
 from come_distill.predictor import ConfidencePredictor

@@ -11,7 +11,8 @@ from come_distill.backbones import GenericTeacher, build
 from come_distill.cache.builder import BuildConfig, build_cache, copy_to_host, plan_segments, pool_per_patch
 from come_distill.cache.cli import main as come_cache
 from come_distill.cache.format import read_manifest
-from come_distill.cache.reader import Cache, read_shard
+from come_distill.cache.reader import Cache
+from come_distill.cache.shards import read_shard
 from come_distill.cache.writer import CacheSettingsError
 from come_distill.sources.images import SegmentFrames, to_unit_float
 from come_distill.sources.datasets import LayoutError

@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+from dataclasses import replace
 
 import h5py
 import numpy as np
@@ -13,7 +14,9 @@ import torch
 
 from come_distill.cache import writer as cache_writer
 from come_distill.cache.format import CacheError, CorruptShardError, quantize_int8, read_manifest
-from come_distill.cache.reader import Cache, SegmentStream, ShardFrames, read_shard
+from come_distill.cache.reader import Cache
+from come_distill.cache.shards import LazyFeatures, read_shard
+from come_distill.cache.stream import SegmentStream
 from come_distill.cache.writer import CacheSettingsError, CacheWriteError, CacheWriter, merge_rank_manifests
 from synthetic_cache import header, make_cache, segment
 
@@ -64,13 +67,13 @@ def test_int8_features_round_trip_within_half_a_step(tmp_path, fmt):
     samples = _samples(3)
     samples[0][1][4][0, 0, 0] = 0  # an all-zero token: scale 0, no division by zero
     samples[0][1][4][0, 0, 1, 0] = 300  # an outlier only coarsens its own token
-    with CacheWriter(tmp_path, {**header(fmt), "feature_dtype": "int8"}) as w:
+    with CacheWriter(tmp_path, replace(header(fmt), feature_dtype="int8")) as w:
         _write(w, samples)
         w.close(complete=True)
     shard = Cache(tmp_path).shards("train")[0]
     stored = next(read_shard(shard.path, fmt, ("l4", "l4_scale")))
     assert stored["l4"].dtype == np.int8 and stored["l4_scale"].dtype == np.float16
-    assert stored["l4_scale"].shape == (4, *header()["grid"], 1)
+    assert stored["l4_scale"].shape == (4, *header().grid, 1)
     got = _read_all(tmp_path)
     for key, f, _, _ in samples:
         x = f[4].astype(np.float32)
@@ -121,9 +124,9 @@ def test_manifest_lists_only_finished_shards_and_resume_completes(tmp_path, fmt)
 def test_other_settings_are_refused_naming_the_setting(tmp_path):
     make_cache(tmp_path, counts={"train": 2})
     with pytest.raises(CacheSettingsError, match="feature_dtype: cache has 'float16', this run asks for 'float32'"):
-        CacheWriter(tmp_path, {**header(), "feature_dtype": "float32"})
+        CacheWriter(tmp_path, replace(header(), feature_dtype="float32"))
     with pytest.raises(CacheSettingsError, match="layers"):
-        CacheWriter(tmp_path, {**header(), "layers": [4, 8]})
+        CacheWriter(tmp_path, replace(header(), layers=(4, 8)))
 
 
 def _disk_full(*args, **kwargs):
@@ -291,7 +294,7 @@ def test_shard_frames_read_exactly_the_frames_asked_for(tmp_path, fmt, dtype):
     assert [s["__key__"] for s in lazy] == [s["__key__"] for s in eager]
     for full, sample in zip(eager, lazy):
         frames = sample["l4"]
-        assert isinstance(frames, ShardFrames) and frames.shape == full["l4"].shape and frames.dtype == full["l4"].dtype
+        assert isinstance(frames, LazyFeatures) and frames.shape == full["l4"].shape and frames.dtype == full["l4"].dtype
         assert isinstance(sample["depth_conf"], np.ndarray)  # only the lazy field is left in the shard
         for order in ([0, 1, 2, 3, 4, 5], [2, 3, 4], [5, 0, 3, 4, 1], [4], []):
             got = frames.read(torch.tensor(order, dtype=torch.long))

@@ -20,7 +20,8 @@ from come_distill.cache.cli import _parser
 from come_distill.cache.cli import main as come_cache
 from come_distill.common.errors import DEBUG_ENV
 from come_distill.cache.format import read_manifest
-from come_distill.cache.reader import Cache, read_shard
+from come_distill.cache.reader import Cache
+from come_distill.cache.shards import read_shard
 from come_distill.cache.writer import BUILD_LOCK, CacheLockedError, CacheWriteError, CacheWriter, build_lock
 from synthetic_cache import header, segment, small_tartanair
 

@@ -8,7 +8,8 @@ import pytest
 from come_distill.backbones import build
 from come_distill.cache.builder import BuildConfig, build_cache, plan_segments
 from come_distill.cache.format import read_manifest
-from come_distill.cache.reader import Cache, read_shard
+from come_distill.cache.reader import Cache
+from come_distill.cache.shards import read_shard
 from come_distill.training.datamodule import CacheDataModule
 from come_distill.sources.images import SegmentFrames, to_unit_float
 from come_distill.training.cli import DistillCLI

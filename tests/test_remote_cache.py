@@ -19,7 +19,9 @@ import webdataset as wds
 
 from come_distill.cache.cli import main as come_cache
 from come_distill.cache.format import CacheError, CorruptShardError, read_manifest
-from come_distill.cache.reader import Cache, SegmentStream, read_shard
+from come_distill.cache.reader import Cache
+from come_distill.cache.shards import read_shard
+from come_distill.cache.stream import SegmentStream
 from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.cli import DistillCLI
 from come_distill.training.module import DistillModule

@@ -11,7 +11,6 @@ ignored; anything else means the checkpoint belongs to another architecture.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 from collections.abc import Callable, Sequence
@@ -22,11 +21,12 @@ from typing import TypeVar
 import torch
 from torch import Tensor, nn
 
+from come_distill.common.hashing import file_sha256
+
 __all__ = [
     "CheckpointError",
     "CheckpointInfo",
     "check_state_dict",
-    "file_sha256",
     "load_checkpoint",
     "read_state_dict",
     "resolve_checkpoint",
@@ -52,15 +52,6 @@ class CheckpointInfo:
 
     def to_dict(self) -> dict[str, str]:
         return {"path": str(self.path), "sha256": self.sha256}
-
-
-def file_sha256(path: str | os.PathLike[str], chunk_size: int = 1 << 20) -> str:
-    """Hex sha256 of a file, read in chunks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while block := handle.read(chunk_size):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def offline_hint(repo_id: str, revision: str | None = None) -> str:

@@ -20,8 +20,9 @@ from typing import Any
 
 from torch import Tensor, nn
 
-from come_distill.backbones.checkpoint import CheckpointInfo, file_sha256
+from come_distill.backbones.checkpoint import CheckpointInfo
 from come_distill.backbones.teacher import Teacher
+from come_distill.common.hashing import file_sha256
 
 __all__ = ["GenericTeacher"]
 

@@ -7,7 +7,7 @@ import queue
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -19,10 +19,13 @@ from torch.utils.data import DataLoader
 from come_distill import __version__
 from come_distill.backbones import Teacher, build
 from come_distill.common.errors import UsageError
-from come_distill.cache.format import SPLITS, CacheError
-from come_distill.cache.writer import CacheWriter, build_lock
+from come_distill.cache.format import FEATURE_DTYPES, FORMATS, SPLITS, TARGETS, CacheError, CacheSettings
+from come_distill.cache import options
+from come_distill.cache.options import flag, flag_name
+from come_distill.cache.writer import SHARD_BYTES, CacheWriter, build_lock
 from come_distill.sources.images import SegmentFrames, collate_segments, to_unit_float
 from come_distill.sources.datasets import (
+    LAYOUTS,
     Segment,
     cap_segments,
     detect_layout,
@@ -38,6 +41,7 @@ __all__ = [
     "BuildSummary",
     "EmptyCacheError",
     "build_cache",
+    "cache_settings",
     "check_space",
     "check_writable",
     "copy_to_host",
@@ -56,47 +60,56 @@ def default_workers(wanted: int = 4) -> int:
 
 @dataclass
 class BuildConfig:
-    """Everything `come-cache` is asked to do (its flags, one field each)."""
+    """Everything `come-cache` is asked to do: one field per flag, its default and help here only."""
 
-    data: Path
-    out: Path
-    model: str = "vggt"
-    checkpoint: str | None = None
-    layers: Sequence[int] = (15,)
-    targets: Sequence[str] = ("depth",)
-    layout: str | None = None
-    camera: str | None = None
-    format: str = "wds"
-    shard_bytes: int = 1 << 30
-    feature_dtype: str = "float16"
-    device: str = "auto"
-    batch_size: int = 1
-    workers: int = field(default_factory=default_workers)
-    segment_length: int = 32
-    frame_step: int = 1
-    image_size: tuple[int, int] | None = None
-    split: tuple[float, float, float] = (0.8, 0.1, 0.1)
-    val_envs: Sequence[str] = ()
-    test_envs: Sequence[str] = ()
-    seed: int = 0
-    max_segments: int | None = None
-    strict: bool = False
-    rank: int = 0
-    world_size: int = 1
-    overrides: dict[str, Any] = field(default_factory=dict)
-    ignore_space: bool = False  # build even when the plan says --out lacks the room
+    data: Path = field(metadata=flag("dataset root (TartanAir v1, v2 or a folder of sequences)", type=Path))
+    out: Path = field(metadata=flag("cache directory to create or resume; a URL (s3://...) needs --stage"))
+    model: str = field(default="vggt", metadata=flag("teacher preset (vggt, vggt-tiny, ...); default vggt"))
+    checkpoint: str | None = field(
+        default=None, metadata=flag("weights: a local model.pt/model.safetensors or a Hugging Face repo id"))
+    layers: Sequence[int] = field(
+        default=(15,), metadata=flag("encoder layer(s), 1-based; default 15", "--layer", type=int, nargs="+"))
+    targets: Sequence[str] = field(
+        default=("depth",), metadata=flag("confidence target(s)", "--target", nargs="+", choices=TARGETS))
+    layout: str | None = field(default=None, metadata=flag("override detection", choices=LAYOUTS))
+    camera: str | None = field(default=None, metadata=flag("TartanAir camera (v1: left, right; v2: lcam_front, ...)"))
+    format: str = field(default="wds", metadata=flag("webdataset tar or HDF5 shards", choices=sorted(FORMATS)))
+    shard_bytes: int = field(default=SHARD_BYTES, metadata=flag("bytes per shard (1GB)", "--shard-size", type=options.parse_size))
+    feature_dtype: str = field(default="float16", metadata=flag(choices=FEATURE_DTYPES))
+    device: str = field(default="auto", metadata=flag("auto (this rank's GPU, else CPU), cpu, cuda, cuda:1, ..."))
+    batch_size: int = field(default=1, metadata=flag("segments per teacher forward pass", type=options.count(1)))
+    workers: int = field(default_factory=default_workers, metadata=flag(
+        "DataLoader workers decoding images (default 4, at most the usable CPUs)", type=options.count(0)))
+    segment_length: int = field(default=32, metadata=flag("frames per segment (S)", type=options.count(1)))
+    frame_step: int = field(default=1, metadata=flag("take every n-th frame", type=options.count(1)))
+    image_size: tuple[int, int] | None = field(
+        default=None, metadata=flag("HxW (multiples of the patch size); default the model's", type=options.image_size))
+    split: tuple[float, float, float] = field(default=(0.8, 0.1, 0.1), metadata=flag(
+        "fractions of trajectories per split", type=float, nargs=3, metavar=("TRAIN", "VAL", "TEST")))
+    val_envs: Sequence[str] = field(
+        default=(), metadata=flag("environments for validation (instead of --split)", nargs="*"))
+    test_envs: Sequence[str] = field(default=(), metadata=flag("environments for test (instead of --split)", nargs="*"))
+    seed: int = field(default=0, metadata=flag("seed of the split and of --max-segments", type=int))
+    max_segments: int | None = field(default=None, metadata=flag("at most this many segments per split", type=options.count(0)))
+    strict: bool = field(
+        default=False, metadata=flag("stop on an unreadable image instead of skipping", action="store_true"))
+    rank: int = field(default=0, metadata=flag("this process (torchrun sets it)", env="RANK", type=int))
+    world_size: int = field(default=1, metadata=flag("processes", env="WORLD_SIZE", type=int))
+    overrides: dict[str, Any] = field(default_factory=dict)  # the teacher's config; Python callers only
+    ignore_space: bool = field(
+        default=False, metadata=flag("build even when --out lacks the planned room", action="store_true"))
 
     def check(self) -> None:
         """Refuse values that cannot work, before anything is built or written."""
         limits = {"batch_size": 1, "workers": 0, "segment_length": 1, "frame_step": 1, "shard_bytes": 1,
                   "world_size": 1}
+        flags = {f.name: flag_name(f) for f in fields(self) if f.name in limits}
         for name, low in limits.items():
             if getattr(self, name) < low:
-                flag = "--shard-size" if name == "shard_bytes" else "--" + name.replace("_", "-")
-                raise UsageError(f"{flag} must be at least {low}, got {getattr(self, name)}")
-        for flag, values in (("--layer", list(self.layers)), ("--target", list(self.targets))):
+                raise UsageError(f"{flags[name]} must be at least {low}, got {getattr(self, name)}")
+        for name, values in (("--layer", list(self.layers)), ("--target", list(self.targets))):
             if len(set(values)) != len(values):
-                raise UsageError(f"{flag} {' '.join(map(str, values))} names one more than once; give each once")
+                raise UsageError(f"{name} {' '.join(map(str, values))} names one more than once; give each once")
         if self.max_segments is not None and self.max_segments < 0:
             raise UsageError(f"--max-segments must be at least 0, got {self.max_segments}")
         if not 0 <= self.rank < self.world_size:
@@ -210,24 +223,35 @@ def plan_segments(cfg: BuildConfig, not_followed: list[str] | None = None) -> tu
     return layout, segments
 
 
-def _shape_settings(cfg: BuildConfig, teacher: Teacher) -> dict[str, Any]:
-    """The manifest settings that fix the cache's size (the teacher's geometry and this build's flags)."""
+def cache_settings(cfg: BuildConfig, teacher: Teacher, layout: str, segments: dict[str, list[Segment]]) -> CacheSettings:
+    """The settings of the cache `cfg` builds from `segments` with `teacher` (its geometry and description)."""
     image_size = tuple(cfg.image_size or teacher.default_image_size)
     patch = teacher.patch_size
     if min(image_size) < 1 or image_size[0] % patch or image_size[1] % patch:
         raise ValueError(f"image size {image_size[0]}x{image_size[1]} is not a positive multiple of the patch size "
                          f"{patch}")
-    return {
-        "layers": sorted(int(x) for x in cfg.layers),
-        "feature_dim": teacher.feature_dim,
-        "patch_size": patch,
-        "image_size": list(image_size),
-        "grid": [image_size[0] // patch, image_size[1] // patch],
-        "targets": list(cfg.targets),
-        "feature_dtype": cfg.feature_dtype,
-        "segment_length": cfg.segment_length,
-        "format": cfg.format,
-    }
+    return CacheSettings(
+        backbone=teacher.describe(),
+        layers=tuple(sorted(int(x) for x in cfg.layers)),
+        feature_dim=teacher.feature_dim,
+        patch_size=patch,
+        image_size=image_size,
+        grid=(image_size[0] // patch, image_size[1] // patch),
+        targets=tuple(cfg.targets),
+        feature_dtype=cfg.feature_dtype,
+        segment_length=cfg.segment_length,
+        frame_step=cfg.frame_step,
+        format=cfg.format,
+        source={
+            "dataset": layout,
+            "root": str(Path(cfg.data).resolve()),
+            "camera": cfg.camera,
+            "split": {"fractions": list(cfg.split), "val_envs": list(cfg.val_envs),
+                      "test_envs": list(cfg.test_envs), "seed": cfg.seed},
+            "max_segments": cfg.max_segments,
+            "counts": {split: len(segs) for split, segs in segments.items()},
+        },
+    )
 
 
 def _geometry(cfg: BuildConfig) -> Teacher:
@@ -239,9 +263,10 @@ def _geometry(cfg: BuildConfig) -> Teacher:
             return build(cfg.model, checkpoint=cfg.checkpoint, targets=list(cfg.targets), **cfg.overrides)
 
 
-def plan_build(cfg: BuildConfig, segments: dict[str, list[Segment]], teacher: Teacher | None = None) -> CachePlan:
+def plan_build(cfg: BuildConfig, layout: str, segments: dict[str, list[Segment]],
+               teacher: Teacher | None = None) -> CachePlan:
     """What building `segments` will write at `cfg.out` and the room there, before any teacher work."""
-    settings = _shape_settings(cfg, teacher or _geometry(cfg))
+    settings = cache_settings(cfg, teacher or _geometry(cfg), layout, segments)
     return plan_cache(segments, settings, cfg.shard_bytes, cfg.out, cfg.world_size, key=lambda seg: sample_key(seg.key))
 
 
@@ -310,7 +335,7 @@ def build_cache(
     device = resolve_device(cfg.device)
     not_followed: list[str] = []
     layout, segments = plan_segments(cfg, not_followed)
-    plan = plan_build(cfg, segments, teacher)
+    plan = plan_build(cfg, layout, segments, teacher)
     if on_plan is not None:
         on_plan(plan)
     if not cfg.ignore_space:
@@ -320,24 +345,23 @@ def build_cache(
     teacher.check_layers(list(cfg.layers))
     teacher.check_targets(list(cfg.targets))
     teacher = teacher.to(device)
-    header = {
-        "backbone": teacher.describe(),
-        **_shape_settings(cfg, teacher),
-        "frame_step": cfg.frame_step,
-        "source": {
-            "dataset": layout,
-            "root": str(Path(cfg.data).resolve()),
-            "camera": cfg.camera,
-            "split": {"fractions": list(cfg.split), "val_envs": list(cfg.val_envs),
-                      "test_envs": list(cfg.test_envs), "seed": cfg.seed},
-            "max_segments": cfg.max_segments,
-            "counts": {split: len(segs) for split, segs in segments.items()},
-        },
-    }
+    settings = cache_settings(cfg, teacher, layout, segments)
     with build_lock(cfg.out, None if cfg.world_size == 1 else cfg.rank):
-        writer = CacheWriter(cfg.out, header, cfg.shard_bytes, cfg.rank, cfg.world_size, tool_version=__version__)
-        summary = BuildSummary(not_followed=not_followed, repaired=writer.repaired)
-        _write_segments(cfg, teacher, device, writer, segments, summary, progress)
+        writer = CacheWriter(cfg.out, settings, cfg.shard_bytes, cfg.rank, cfg.world_size, tool_version=__version__)
+        mine = [(split, seg) for split in SPLITS for i, seg in enumerate(segments[split])
+                if i % cfg.world_size == cfg.rank]
+        todo = [(split, seg) for split, seg in mine if sample_key(seg.key) not in writer.done]
+        sink = _SegmentSink(writer, {sample_key(seg.key): split for split, seg in todo}, cfg.strict, progress)
+        start = time.perf_counter()
+        _run_teacher(cfg, teacher, device, settings, [seg for _, seg in todo], sink)
+        resumed = len(mine) - len(todo)
+        manifest = writer.close(complete=sink.written + resumed > 0)
+    shards = [s for split in manifest["splits"].values() for s in split["shards"]]
+    summary = BuildSummary(
+        written=sink.written, resumed=resumed, skipped=list(manifest["skipped"]), not_followed=not_followed,
+        repaired=writer.repaired, shards=len(shards), bytes=sum(s["bytes"] for s in shards), frames=sink.frames,
+        seconds=time.perf_counter() - start, complete=bool(manifest.get("complete")),
+    )
     if summary.skipped and not summary.written and not summary.resumed:
         reasons = "; ".join(f"{s['key']}: {s['reason']}" for s in summary.skipped[:2])
         raise EmptyCacheError(
@@ -347,38 +371,20 @@ def build_cache(
     return summary
 
 
-def _write_segments(cfg: BuildConfig, teacher: Teacher, device: torch.device, writer: CacheWriter,
-                    segments: dict[str, list[Segment]], summary: BuildSummary,
-                    progress: Callable[[int, int, str], None] | None) -> None:
-    """Run the teacher over this rank's segments not yet cached and write them; fills in `summary`."""
-    image_size, patch = tuple(writer.header["image_size"]), teacher.patch_size
-    mine = [(split, seg) for split in SPLITS for i, seg in enumerate(segments[split]) if i % cfg.world_size == cfg.rank]
-    todo = [(split, seg) for split, seg in mine if sample_key(seg.key) not in writer.done]
-    summary.resumed = len(mine) - len(todo)
-    split_of = {sample_key(seg.key): split for split, seg in todo}
+class _SegmentSink:
+    """The writer thread's side of a build: writes or skips each segment the teacher ran on, and counts them.
 
-    loader = DataLoader(
-        SegmentFrames([seg for _, seg in todo], image_size, patch), batch_size=cfg.batch_size,
-        num_workers=cfg.workers, collate_fn=collate_segments, pin_memory=device.type == "cuda",
-    )
-    start = time.perf_counter()
-    background = _Background()
-    done = 0
+    Only the writer thread calls it while the build runs; its counts are read once that thread has ended.
+    """
 
-    def skip(key: str, reason: str) -> None:
-        if cfg.strict:
-            raise RuntimeError(f"segment {key}: {reason} (--strict makes this fatal; drop it to skip such segments)")
-        writer.skip(key, reason)
+    def __init__(self, writer: CacheWriter, split_of: dict[str, str], strict: bool,
+                 progress: Callable[[int, int, str], None] | None) -> None:
+        self.writer, self.split_of, self.strict, self.progress = writer, split_of, strict, progress
+        self.done = self.written = self.frames = 0
 
-    def count(key: str) -> None:
-        nonlocal done
-        done += 1
-        if progress:
-            progress(done, len(todo), key)
-
-    def store(keys: list[str], host: dict[str, dict[Any, torch.Tensor]], ready: Any, thumbs: np.ndarray,
+    def store(self, keys: list[str], host: dict[str, dict[Any, torch.Tensor]], ready: Any, thumbs: np.ndarray,
               metas: list[dict[str, Any]]) -> None:
-        """On the writer thread: wait for the batch's device-to-host copies, then write or skip each segment."""
+        """Wait for a batch's device-to-host copies, then write each segment, or skip it if its confidence is bad."""
         if ready is not None:
             ready.synchronize()
         features = {layer: f.numpy() for layer, f in host["features"].items()}
@@ -386,43 +392,59 @@ def _write_segments(cfg: BuildConfig, teacher: Teacher, device: torch.device, wr
         for i, key in enumerate(keys):
             bad = [t for t, c in pooled.items() if not np.isfinite(c[i]).all()]
             if bad:
-                skip(key, f"non-finite teacher confidence ({', '.join(bad)})")
+                self._skip(key, f"non-finite teacher confidence ({', '.join(bad)})")
             else:
-                writer.write(split_of[key], key, {layer: f[i] for layer, f in features.items()},
-                             {t: c[i] for t, c in pooled.items()}, thumbs[i], metas[i])
-                summary.written += 1
-                summary.frames += thumbs.shape[1]
-            count(key)
+                self.writer.write(self.split_of[key], key, {layer: f[i] for layer, f in features.items()},
+                                  {t: c[i] for t, c in pooled.items()}, thumbs[i], metas[i])
+                self.written += 1
+                self.frames += thumbs.shape[1]
+            self._count(key)
 
-    def fail(errors: list[dict[str, str]]) -> None:
+    def fail(self, errors: list[dict[str, str]]) -> None:
+        """Skip the segments whose frames could not be read."""
         for failed in errors:
-            skip(sample_key(failed["key"]), failed["error"])
-            count(sample_key(failed["key"]))
+            self._skip(sample_key(failed["key"]), failed["error"])
+            self._count(sample_key(failed["key"]))
 
+    def _skip(self, key: str, reason: str) -> None:
+        if self.strict:
+            raise RuntimeError(f"segment {key}: {reason} (--strict makes this fatal; drop it to skip such segments)")
+        self.writer.skip(key, reason)
+
+    def _count(self, key: str) -> None:
+        self.done += 1
+        if self.progress:
+            self.progress(self.done, len(self.split_of), key)
+
+
+def _run_teacher(cfg: BuildConfig, teacher: Teacher, device: torch.device, settings: CacheSettings,
+                 todo: list[Segment], sink: _SegmentSink) -> None:
+    """Run the teacher over `todo` on this thread while `sink` stores the results on the writer thread.
+
+    On any error the open shards are dropped (the manifest keeps its finished ones) and the error is raised.
+    """
+    loader = DataLoader(
+        SegmentFrames(todo, settings.image_size, settings.patch_size), batch_size=cfg.batch_size,
+        num_workers=cfg.workers, collate_fn=collate_segments, pin_memory=device.type == "cuda",
+    )
     dtype = torch.float32 if cfg.feature_dtype == "float32" else torch.float16  # the writer makes int8
+    background = _Background()
     try:
         for batch in loader:
             if batch["errors"]:
-                background.put(fail, batch["errors"])
+                background.put(sink.fail, batch["errors"])
             if batch["images"] is None:
                 continue
             images = to_unit_float(batch["images"].to(device, non_blocking=True))
             out = teacher(images, layers=list(cfg.layers), targets=list(cfg.targets))
             host, ready = copy_to_host({
                 "features": {layer: f.to(dtype) for layer, f in out.features.items()},
-                "confidence": {t: pool_per_patch(c, patch) for t, c in out.confidence.items()},
+                "confidence": {t: pool_per_patch(c, settings.patch_size) for t, c in out.confidence.items()},
             })
-            background.put(store, [sample_key(k) for k in batch["keys"]], host, ready, batch["thumbs"].numpy(),
+            background.put(sink.store, [sample_key(k) for k in batch["keys"]], host, ready, batch["thumbs"].numpy(),
                            batch["meta"])
         background.close()
     except BaseException:
         background.close(raise_error=False)
-        writer.abort()
+        sink.writer.abort()
         raise
-    cached = summary.written + summary.resumed
-    manifest = writer.close(complete=cached > 0)
-    summary.seconds = time.perf_counter() - start
-    summary.complete = bool(manifest.get("complete"))
-    summary.skipped = list(manifest["skipped"])
-    shards = [s for split in manifest["splits"].values() for s in split["shards"]]
-    summary.shards, summary.bytes = len(shards), sum(s["bytes"] for s in shards)

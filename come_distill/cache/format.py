@@ -1,39 +1,25 @@
-"""The `come-cache/1` on-disk contract: field names, manifest I/O and checksums (DESIGN.md)."""
+"""The `come-cache/1` on-disk contract: field names, the manifest's settings and manifest I/O (DESIGN.md)."""
 
 from __future__ import annotations
 
-import hashlib
+import dataclasses
 import json
 import os
 import tarfile
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from come_distill.sources.datasets import SPLITS
+
 SCHEMA = "come-cache/1"
 MANIFEST = "manifest.json"
 FORMATS = {"wds": ".tar", "h5": ".h5"}
-SPLITS = ("train", "val", "test")
 TARGETS = ("depth", "point", "min")
 FEATURE_DTYPES = ("float16", "float32", "int8")
-
-# Manifest fields that describe what the cache holds; a resumed build must match them all.
-SETTINGS_KEYS = (
-    "backbone",
-    "layers",
-    "feature_dim",
-    "patch_size",
-    "image_size",
-    "grid",
-    "targets",
-    "feature_dtype",
-    "segment_length",
-    "frame_step",
-    "format",
-    "source",
-)
 
 
 class CacheError(ValueError):
@@ -77,21 +63,6 @@ def shard_name(split: str, index: int, fmt: str, rank: int | None = None) -> str
     """`train-000000.tar`; with a rank (distributed builds) `train-r003-000000.tar`."""
     rank_part = "" if rank is None else f"r{rank:03d}-"
     return f"{split}-{rank_part}{index:06d}{FORMATS[fmt]}"
-
-
-def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
-    """Hex sha256 of a file, streamed."""
-    with open(path, "rb") as f:
-        return sha256_stream(f, chunk)[1]
-
-
-def sha256_stream(f: Any, chunk: int = 1 << 22) -> tuple[int, str]:
-    """Byte count and hex sha256 of what is left in a binary file object, read in chunks."""
-    digest, size = hashlib.sha256(), 0
-    while block := f.read(chunk):
-        digest.update(block)
-        size += len(block)
-    return size, digest.hexdigest()
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
@@ -154,18 +125,57 @@ def member_offsets(path: Path) -> list[dict[str, list[int]]]:
     return samples
 
 
-def settings_of(manifest: dict[str, Any]) -> dict[str, Any]:
-    """The part of a manifest that a resumed build must reproduce exactly."""
-    return {key: manifest.get(key) for key in SETTINGS_KEYS}
+@dataclass(frozen=True)
+class CacheSettings:
+    """What a cache holds: the manifest's header, which a resumed build must reproduce exactly.
+
+    Sequences are tuples here and lists in `manifest.json`; `backbone` and `source` are free-form JSON.
+    A field an older manifest lacks reads as None.
+    """
+
+    backbone: dict[str, Any]
+    layers: tuple[int, ...]
+    feature_dim: int
+    patch_size: int
+    image_size: tuple[int, int]
+    grid: tuple[int, int]
+    targets: tuple[str, ...]
+    feature_dtype: str
+    segment_length: int
+    frame_step: int
+    format: str
+    source: dict[str, Any]
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, list):
+                object.__setattr__(self, f.name, tuple(value))
+
+    @classmethod
+    def from_json(cls, manifest: dict[str, Any]) -> "CacheSettings":
+        """The settings of a manifest (the other keys, such as its shard lists, are ignored)."""
+        return cls(**{f.name: manifest.get(f.name) for f in dataclasses.fields(cls)})
+
+    def to_json(self) -> dict[str, Any]:
+        """The manifest keys these settings are written as (sequences as lists, as `json` reads them back)."""
+        return {f.name: _as_json(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    def diff(self, asked: "CacheSettings") -> list[str]:
+        """Human-readable list of what `asked` changes in these settings, descending into nested dicts."""
+        return _diff(self.to_json(), asked.to_json())
 
 
-def settings_diff(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
-    """Human-readable list of the settings that differ, descending into nested dicts."""
+def _as_json(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value
+
+
+def _diff(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
     diffs = []
     for key in sorted(set(old) | set(new)):
         a, b = old.get(key), new.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
-            diffs += settings_diff(a, b, f"{prefix}{key}.")
+            diffs += _diff(a, b, f"{prefix}{key}.")
         elif a != b:
             diffs.append(f"{prefix}{key}: cache has {a!r}, this run asks for {b!r}")
     return diffs

@@ -16,12 +16,12 @@ import shutil
 import tarfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 import webdataset as wds
 
-from come_distill.cache.format import confidence_field, feature_field, scale_field
+from come_distill.cache.format import CacheSettings, confidence_field, feature_field, scale_field
 from come_distill.sources.images import default_thumb_size
 from come_distill.sources.datasets import Segment
 
@@ -75,18 +75,18 @@ def _size(n: int) -> str:
     return f"{n} B"
 
 
-def sample_arrays(header: dict[str, Any]) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+def sample_arrays(settings: CacheSettings) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
     """Shape and dtype of each array field of one segment, as `CacheWriter` stores them."""
-    s, (h, w), c = header["segment_length"], header["grid"], header["feature_dim"]
-    int8 = header["feature_dtype"] == "int8"
+    s, (h, w), c = settings.segment_length, settings.grid, settings.feature_dim
+    int8 = settings.feature_dtype == "int8"
     arrays: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
-    for layer in header["layers"]:
-        arrays[feature_field(layer)] = ((s, h, w, c), np.dtype(header["feature_dtype"]))
+    for layer in settings.layers:
+        arrays[feature_field(layer)] = ((s, h, w, c), np.dtype(settings.feature_dtype))
         if int8:
             arrays[scale_field(layer)] = ((s, h, w, 1), np.dtype(np.float16))
-    for target in header["targets"]:
+    for target in settings.targets:
         arrays[confidence_field(target)] = ((s, h, w), np.dtype(np.float32))
-    thumb = default_thumb_size(tuple(header["image_size"]), header["patch_size"])
+    thumb = default_thumb_size(settings.image_size, settings.patch_size)
     arrays["thumb"] = ((s, *thumb, 3), np.dtype(np.uint8))
     return arrays
 
@@ -154,18 +154,18 @@ def _manifest_bytes(chunks: list[list[tuple[str, Segment]]], members: list[str],
 
 
 def plan_cache(
-    segments: dict[str, list[Segment]], header: dict[str, Any], shard_bytes: int, out: Path | str,
+    segments: dict[str, list[Segment]], settings: CacheSettings, shard_bytes: int, out: Path | str,
     world_size: int = 1, key: Callable[[Segment], str] = lambda seg: seg.key,
 ) -> CachePlan:
-    """The plan of writing `segments` with the manifest settings `header` in shards of `shard_bytes`.
+    """The plan of writing `segments` into a cache of `settings` in shards of `shard_bytes`.
 
     Shards roll as `CacheWriter` rolls them (once their arrays reach the budget), per split and per rank.
     """
-    arrays = sample_arrays(header)
+    arrays = sample_arrays(settings)
     array_bytes = {field: _npy_bytes(shape, dtype) for field, (shape, dtype) in arrays.items()}
     raw = {field: math.prod(shape) * dtype.itemsize for field, (shape, dtype) in arrays.items()}
     per_shard = max(1, -(-shard_bytes // sum(raw.values())))
-    tar = header["format"] == "wds"
+    tar = settings.format == "wds"
     chunks = []
     for split_segments in segments.values():
         for rank in range(world_size):
@@ -177,7 +177,7 @@ def plan_cache(
     return CachePlan(
         out=str(out), segments={split: len(segs) for split, segs in segments.items()},
         frames=sum(len(seg.frames) for segs in segments.values() for seg in segs), shards=len(chunks), bytes=total,
-        existing=existing, free=free_bytes(out), feature_dtype=header["feature_dtype"], format=header["format"],
+        existing=existing, free=free_bytes(out), feature_dtype=settings.feature_dtype, format=settings.format,
     )
 
 

@@ -9,7 +9,8 @@ import os
 from pathlib import Path
 from typing import Any
 
-from come_distill.cache.format import MANIFEST, CacheError, read_manifest, sha256_stream
+from come_distill.cache.format import MANIFEST, CacheError, read_manifest
+from come_distill.common.hashing import stream_sha256
 
 # The package that gives fsspec each common scheme, for the error when it is missing.
 _BACKENDS = {
@@ -108,7 +109,7 @@ class Remote:
         """Byte size and hex sha256 of a remote file, streamed once; None when it does not exist."""
         try:
             with self.fs.open(path, "rb", block_size=chunk, cache_type="none") as f:
-                return sha256_stream(f, chunk)
+                return stream_sha256(f, chunk)
         except FileNotFoundError:
             return None
         except Exception as err:

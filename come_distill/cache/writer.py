@@ -26,18 +26,17 @@ from come_distill.cache.format import (
     SCHEMA,
     SPLITS,
     CacheError,
+    CacheSettings,
     confidence_field,
     feature_field,
     member_offsets,
     quantize_int8,
     read_manifest,
     scale_field,
-    settings_diff,
-    settings_of,
-    sha256_file,
     shard_name,
     write_json_atomic,
 )
+from come_distill.common.hashing import file_sha256
 
 __all__ = [
     "BUILD_LOCK",
@@ -46,6 +45,7 @@ __all__ = [
     "CacheSettingsError",
     "CacheWriteError",
     "CacheWriter",
+    "SHARD_BYTES",
     "build_lock",
     "merge_rank_manifests",
 ]
@@ -55,6 +55,9 @@ BUILD_LOCK = ".build.lock"
 
 RESUME_SHA256_BYTES = 1 << 30
 """A resume checks the sha256 of every listed shard while they total at most this many bytes."""
+
+SHARD_BYTES = 10**9
+"""A shard is closed once its arrays reach this many bytes (`come-cache --shard-size 1GB`)."""
 
 
 class CacheSettingsError(CacheError):
@@ -185,9 +188,8 @@ _SHARD_TYPES = {"wds": _TarShard, "h5": _H5Shard}
 class CacheWriter:
     """Takes segments as they come, rolls shards by a byte budget, publishes the manifest after each shard.
 
-    `header` holds the manifest's settings (backbone, layers, feature_dim, patch_size, image_size, grid,
-    targets, feature_dtype, segment_length, frame_step, format, source). Opening an existing cache with
-    the same settings resumes it: `done` lists the segments already in finished shards, and temporary or
+    `settings` are what the cache holds (the manifest's header). Opening an existing cache with the
+    same settings resumes it: `done` lists the segments already in finished shards, and temporary or
     unlisted shard files of an interrupted run are removed. A listed shard that is missing or damaged is
     unlisted (`repaired` says which and why), so its segments count as not done and are written again.
     Other settings are refused. Builds hold `build_lock` around a writer so that no two write at once.
@@ -196,19 +198,19 @@ class CacheWriter:
     def __init__(
         self,
         root: Path | str,
-        header: dict[str, Any],
-        shard_bytes: int = 1 << 30,
+        settings: CacheSettings,
+        shard_bytes: int = SHARD_BYTES,
         rank: int = 0,
         world_size: int = 1,
         tool_version: str = "",
     ) -> None:
         self.root = Path(root)
-        self.header = dict(header)
-        self.fmt = header["format"]
+        self.settings = settings
+        self.fmt = settings.format
         if self.fmt not in FORMATS:
             raise CacheError(f"unknown shard format {self.fmt!r}; choose one of {sorted(FORMATS)}")
-        if header["feature_dtype"] not in FEATURE_DTYPES:
-            raise CacheError(f"unknown feature dtype {header['feature_dtype']!r}; choose one of {FEATURE_DTYPES}")
+        if settings.feature_dtype not in FEATURE_DTYPES:
+            raise CacheError(f"unknown feature dtype {settings.feature_dtype!r}; choose one of {FEATURE_DTYPES}")
         if shard_bytes <= 0:
             raise CacheError(f"shard size must be positive, got {shard_bytes} bytes")
         self.shard_bytes = shard_bytes
@@ -291,26 +293,26 @@ class CacheWriter:
     # ---- internals ---------------------------------------------------------------------------------
 
     def _expected_fields(self) -> tuple[str, ...]:
-        h = self.header
-        return (*(feature_field(layer) for layer in h["layers"]), *(confidence_field(t) for t in h["targets"]))
+        h = self.settings
+        return (*(feature_field(layer) for layer in h.layers), *(confidence_field(t) for t in h.targets))
 
     def _sample_fields(self, key, features, confidence, thumb, meta) -> dict[str, Any]:
-        h = self.header
-        s, (gh, gw), c = h["segment_length"], h["grid"], h["feature_dim"]
-        missing = [f"layer {layer}" for layer in h["layers"] if layer not in features]
-        missing += [f"target {t}" for t in h["targets"] if t not in confidence]
+        h = self.settings
+        s, (gh, gw), c = h.segment_length, h.grid, h.feature_dim
+        missing = [f"layer {layer}" for layer in h.layers if layer not in features]
+        missing += [f"target {t}" for t in h.targets if t not in confidence]
         if missing:
             raise CacheError(f"segment {key} lacks {', '.join(missing)} that the cache declares")
         fields: dict[str, Any] = {}
-        for layer in h["layers"]:
+        for layer in h.layers:
             arr = np.asarray(features[layer])
             if arr.shape != (s, gh, gw, c):
                 raise CacheError(f"segment {key}: layer {layer} has shape {arr.shape}, expected {(s, gh, gw, c)}")
-            if h["feature_dtype"] == "int8":
+            if h.feature_dtype == "int8":
                 fields[feature_field(layer)], fields[scale_field(layer)] = quantize_int8(arr)
             else:
-                fields[feature_field(layer)] = np.ascontiguousarray(arr, dtype=h["feature_dtype"])
-        for target in h["targets"]:
+                fields[feature_field(layer)] = np.ascontiguousarray(arr, dtype=h.feature_dtype)
+        for target in h.targets:
             arr = np.ascontiguousarray(confidence[target], dtype=np.float32)
             if arr.shape != (s, gh, gw):
                 raise CacheError(f"segment {key}: {target} confidence has shape {arr.shape}, expected {(s, gh, gw)}")
@@ -327,8 +329,7 @@ class CacheWriter:
     def _load_or_start(self) -> dict[str, Any]:
         merged = self.root / MANIFEST
         if merged.is_file():
-            existing = read_manifest(self.root)
-            diffs = settings_diff(settings_of(existing), settings_of(self.header))
+            diffs = CacheSettings.from_json(read_manifest(self.root)).diff(self.settings)
             if diffs:
                 raise CacheSettingsError(
                     f"{self.root} already holds a cache built with other settings:\n  - "
@@ -339,7 +340,7 @@ class CacheWriter:
         if own.is_file():
             state = read_manifest(self.root, self._own_name)
         else:
-            state = {**self.header, "schema": SCHEMA, "splits": {}, "skipped": [], "complete": False}
+            state = {**self.settings.to_json(), "schema": SCHEMA, "splits": {}, "skipped": [], "complete": False}
             if self.world_size > 1:
                 state.update(rank=self.rank, world_size=self.world_size)
         state["tool_version"] = self.tool_version
@@ -427,7 +428,7 @@ class CacheWriter:
             "index": index,
             "samples": len(keys),
             "bytes": final.stat().st_size,
-            "sha256": sha256_file(final),
+            "sha256": file_sha256(final),
             "keys": keys,
         }
         if self.fmt == "wds":  # a remote reader fetches each sample's members as byte ranges
@@ -470,7 +471,7 @@ def _shard_problem(path: Path, entry: dict[str, Any], check_sha256: bool) -> str
     size = path.stat().st_size
     if size != entry["bytes"]:
         return f"{size} bytes, the manifest lists {entry['bytes']}"
-    if check_sha256 and sha256_file(path) != entry["sha256"]:
+    if check_sha256 and file_sha256(path) != entry["sha256"]:
         return "sha256 differs from the manifest (damaged)"
     return None
 
