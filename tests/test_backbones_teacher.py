@@ -88,6 +88,13 @@ def test_unknown_target(teacher, images) -> None:
         build("vggt-tiny", targets=["normals"])
 
 
+@pytest.mark.parametrize("name", ["vggt-tiny", "pi3-tiny", "da3-tiny", "mapanything-tiny"])
+def test_every_preset_reads_one_target_name_as_a_list_of_one(name: str) -> None:
+    assert build(name, targets="depth").describe() == build(name, targets=["depth"]).describe()
+    with pytest.raises(ValueError, match=r"unknown targets \['normals'\]"):
+        build(name, targets="normals")
+
+
 def test_bad_images(teacher) -> None:
     with pytest.raises(ValueError, match="not a multiple of the patch size 14"):
         teacher(torch.rand(1, 2, 3, 100, 140), layers=[2])

@@ -17,7 +17,6 @@ confidence ``depth_conf`` is ``1 + exp`` of its second: the target ``depth`` nam
 
 from __future__ import annotations
 
-import os
 from collections.abc import Collection, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from itertools import islice
@@ -26,12 +25,11 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from come_distill.backbones.checkpoint import CheckpointInfo, build_network
 from come_distill.backbones.dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
 from come_distill.backbones.dpt import DPTHead
 from come_distill.common.layers import RotaryPositionEmbedding2D, patch_positions
 from come_distill.backbones.registry import register_preset
-from come_distill.backbones.teacher import Teacher
+from come_distill.backbones.teacher import NetworkTeacher
 
 __all__ = [
     "DA3",
@@ -44,7 +42,6 @@ __all__ = [
     "DA3Encoder",
     "DA3Output",
     "DA3Teacher",
-    "build_da3_teacher",
 ]
 
 #: Hugging Face repo id of the released DA3-Giant 1.1 weights (``model.safetensors``), the reference Co-Me teacher.
@@ -234,6 +231,11 @@ class DA3(nn.Module):
         )
 
     @property
+    def unused_checkpoint_prefixes(self) -> tuple[str, ...]:
+        """Checkpoint key prefixes of the released parts this model does not build."""
+        return UNBUILT_PREFIXES
+
+    @property
     def encoder(self) -> DA3Encoder:
         """The DINOv2 encoder, ``backbone.pretrained``."""
         return self.backbone.pretrained  # type: ignore[return-value]
@@ -303,67 +305,41 @@ class DA3(nn.Module):
         return output
 
 
-class DA3Teacher(Teacher):
+class DA3Teacher(NetworkTeacher):
     """A frozen :class:`DA3` as a teacher: target ``depth``, the head's ``depth_conf``.
 
-    On CUDA the encoder runs under bfloat16 autocast, the head in float32.
+    On CUDA the encoder runs under bfloat16 autocast, the head in float32. Checkpoints load with or without
+    the api class's ``model.`` prefix.
     """
 
-    def __init__(self, model: DA3, *, name: str = "da3", checkpoint: CheckpointInfo | None = None) -> None:
-        config = model.config
-        super().__init__(
-            model,
-            name=name,
-            patch_size=config.patch_size,
-            num_layers=config.depth,
-            feature_dim=config.embed_dim,
-            base_targets=DA3_TARGETS,
-            default_image_size=(config.img_size, config.img_size),
-            config=config.to_dict(),
-            checkpoint=checkpoint,
-        )
+    network = DA3
+    default_name = "da3"
+    label = "Depth Anything 3"
+    network_targets = DA3_TARGETS
+    unknown_targets = "unknown targets {unknown} for {label}; valid targets: {valid} (its one confidence map, depth_conf)"
+    strip_prefix = API_PREFIX
 
-    def compute(
+    @staticmethod
+    def encoder_depth(config: DA3Config) -> int:
+        """Blocks of the DINOv2 encoder."""
+        return config.depth
+
+    def run(
         self, images: Tensor, layers: tuple[int, ...], targets: tuple[str, ...]
     ) -> tuple[dict[int, Tensor], dict[str, Tensor]]:
-        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=images.is_cuda):
-            output = self.model(images, layers, head=bool(targets))
+        output = self.model(images, layers, head=bool(targets))
         return output.features, {target: output.depth_conf for target in targets}
 
 
-def _check_targets(targets: Collection[str] | None) -> None:
-    """Refuse targets DA3 does not have (before any network is built)."""
-    unknown = [target for target in targets or () if target not in DA3_TARGETS]
-    if unknown:
-        raise ValueError(
-            f"unknown targets {unknown} for Depth Anything 3; valid targets: {', '.join(DA3_TARGETS)} "
-            "(its one confidence map, depth_conf)"
-        )
-
-
-def build_da3_teacher(
-    name: str,
-    config: DA3Config,
-    checkpoint: str | os.PathLike[str] | None,
-    targets: Collection[str] | None = None,
-    seed: int = 0,
-) -> DA3Teacher:
-    """Build a DA3 teacher: ``checkpoint``'s weights (with or without the api class's ``model.`` prefix),
-    else seeded ones."""
-    _check_targets(targets)
-    model, info = build_network(lambda: DA3(config), checkpoint, seed, lambda m: UNBUILT_PREFIXES, API_PREFIX)
-    return DA3Teacher(model, name=name, checkpoint=info)
-
-
 register_preset(
-    "da3", build_da3_teacher, DA3Config, default_checkpoint=DA3_CHECKPOINT,
+    "da3", DA3Teacher.build, DA3Config, default_checkpoint=DA3_CHECKPOINT,
     doc="DA3-Giant 1.1. ``checkpoint=None`` loads :data:`DA3_CHECKPOINT` (``pretrained=False``: seeded weights).",
 )
 register_preset(
-    "da3-large", build_da3_teacher, DA3Config, DA3_LARGE, default_checkpoint=DA3_LARGE_CHECKPOINT,
+    "da3-large", DA3Teacher.build, DA3Config, DA3_LARGE, default_checkpoint=DA3_LARGE_CHECKPOINT,
     doc="DA3-Large 1.1 (:data:`DA3_LARGE`). ``checkpoint=None`` loads :data:`DA3_LARGE_CHECKPOINT`.",
 )
 register_preset(
-    "da3-tiny", build_da3_teacher, DA3Config, DA3_TINY,
+    "da3-tiny", DA3Teacher.build, DA3Config, DA3_TINY,
     doc="Tiny DA3 (:data:`DA3_TINY`) for tests; seeded random weights unless ``checkpoint``.",
 )

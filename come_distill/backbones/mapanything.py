@@ -11,7 +11,6 @@ A ``save_pretrained`` file names the DPT tensors by their aliases (``dense_head.
 
 from __future__ import annotations
 
-import os
 import re
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -21,12 +20,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from come_distill.backbones.checkpoint import CheckpointError, CheckpointInfo, build_network
+from come_distill.backbones.checkpoint import CheckpointError
 from come_distill.backbones.dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
 from come_distill.backbones.dpt import FeatureFusionBlock
 from come_distill.common.layers import Block
 from come_distill.backbones.registry import register_preset
-from come_distill.backbones.teacher import Teacher
+from come_distill.backbones.teacher import NetworkTeacher
 
 __all__ = [
     "MAPANYTHING_CHECKPOINT",
@@ -37,7 +36,6 @@ __all__ = [
     "MapAnythingDPT",
     "MapAnythingOutput",
     "MapAnythingTeacher",
-    "build_mapanything_teacher",
     "canonical_state_dict",
 ]
 
@@ -296,6 +294,11 @@ class MapAnything(nn.Module):
         self.dpt_regressor_head = DPTRegressor(config.dpt_features)
 
     @property
+    def unused_checkpoint_prefixes(self) -> tuple[str, ...]:
+        """Checkpoint key prefixes of the released parts this model does not build."""
+        return UNBUILT_PREFIXES
+
+    @property
     def vit(self) -> DINOv2:
         """The DINOv2 encoder (``encoder.model``)."""
         return self.encoder.model
@@ -387,69 +390,35 @@ class MapAnything(nn.Module):
         return 1.0 + torch.exp(channels[:, :, CONF_CHANNEL]), torch.exp(channels[:, :, DEPTH_CHANNEL])
 
 
-class MapAnythingTeacher(Teacher):
+class MapAnythingTeacher(NetworkTeacher):
     """A frozen :class:`MapAnything` as a teacher: target ``depth``, its confidence ``1 + exp(channel 4)``.
 
-    On CUDA the encoder and info sharing run under bfloat16 autocast, the dense head in float32.
+    On CUDA the encoder and info sharing run under bfloat16 autocast, the dense head in float32. Checkpoints
+    load with canonical or alias key names.
     """
 
-    def __init__(
-        self, model: MapAnything, *, name: str = "mapanything", checkpoint: CheckpointInfo | None = None
-    ) -> None:
-        config = model.config
-        super().__init__(
-            model,
-            name=name,
-            patch_size=config.patch_size,
-            num_layers=config.encoder_depth,
-            feature_dim=config.embed_dim,
-            base_targets=MAPANYTHING_TARGETS,
-            default_image_size=(config.img_size, config.img_size),
-            config=config.to_dict(),
-            checkpoint=checkpoint,
-        )
+    network = MapAnything
+    default_name = "mapanything"
+    label = "MapAnything"
+    network_targets = MAPANYTHING_TARGETS
+    unknown_targets = (
+        "unknown targets {unknown} for {label}: it has one confidence map, for its depth; valid targets: {valid}"
+    )
+    rename = staticmethod(canonical_state_dict)
 
-    def compute(
+    def run(
         self, images: Tensor, layers: tuple[int, ...], targets: tuple[str, ...]
     ) -> tuple[dict[int, Tensor], dict[str, Tensor]]:
-        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=images.is_cuda):
-            output = self.model(images, layers, confidence=bool(targets))
+        output = self.model(images, layers, confidence=bool(targets))
         return output.features, {target: output.conf for target in targets}
 
 
-def _check_targets(targets: Collection[str] | None) -> None:
-    """Refuse targets MapAnything does not have (before any network is built)."""
-    if isinstance(targets, str):
-        targets = (targets,)
-    unknown = [target for target in targets or () if target not in MAPANYTHING_TARGETS]
-    if unknown:
-        raise ValueError(
-            f"unknown targets {unknown} for MapAnything: it has one confidence map, for its depth; valid targets: "
-            f"{', '.join(MAPANYTHING_TARGETS)}"
-        )
-
-
-def build_mapanything_teacher(
-    name: str,
-    config: MapAnythingConfig,
-    checkpoint: str | os.PathLike[str] | None,
-    targets: Collection[str] | None = None,
-    seed: int = 0,
-) -> MapAnythingTeacher:
-    """Build a MapAnything teacher: ``checkpoint``'s weights (canonical or alias names), else seeded ones."""
-    _check_targets(targets)
-    model, info = build_network(
-        lambda: MapAnything(config), checkpoint, seed, lambda m: UNBUILT_PREFIXES, rename=canonical_state_dict
-    )
-    return MapAnythingTeacher(model, name=name, checkpoint=info)
-
-
 register_preset(
-    "mapanything", build_mapanything_teacher, MapAnythingConfig, default_checkpoint=MAPANYTHING_CHECKPOINT,
+    "mapanything", MapAnythingTeacher.build, MapAnythingConfig, default_checkpoint=MAPANYTHING_CHECKPOINT,
     doc="MapAnything v1.1. ``checkpoint=None`` loads :data:`MAPANYTHING_CHECKPOINT` (``pretrained=False``: seeded "
     "random weights).",
 )
 register_preset(
-    "mapanything-tiny", build_mapanything_teacher, MapAnythingConfig, MAPANYTHING_TINY,
+    "mapanything-tiny", MapAnythingTeacher.build, MapAnythingConfig, MAPANYTHING_TINY,
     doc="Tiny MapAnything (:data:`MAPANYTHING_TINY`) for tests; seeded random weights unless ``checkpoint``.",
 )

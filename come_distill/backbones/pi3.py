@@ -12,7 +12,6 @@ Pi3 has one confidence map, the raw per-pixel logit of its confidence head: the 
 
 from __future__ import annotations
 
-import os
 from collections.abc import Collection
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -21,11 +20,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from come_distill.backbones.checkpoint import CheckpointInfo, build_network
 from come_distill.backbones.dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
 from come_distill.common.layers import Block, RotaryPositionEmbedding2D, patch_positions
 from come_distill.backbones.registry import register_preset
-from come_distill.backbones.teacher import Teacher
+from come_distill.backbones.teacher import NetworkTeacher
 
 __all__ = [
     "PI3_CHECKPOINT",
@@ -38,7 +36,6 @@ __all__ = [
     "Pi3Output",
     "Pi3Teacher",
     "TransformerDecoder",
-    "build_pi3_teacher",
 ]
 
 #: Hugging Face repo id of the released Pi3 weights (its file is ``model.safetensors``).
@@ -332,57 +329,27 @@ class Pi3(nn.Module):
         return output
 
 
-class Pi3Teacher(Teacher):
+class Pi3Teacher(NetworkTeacher):
     """A frozen :class:`Pi3` as a teacher: targets ``depth``, ``point`` and ``min``, all the raw confidence logit.
 
     On CUDA the encoder and decoders run under bfloat16 autocast, the confidence head in float32.
+    Every target needs the same network.
     """
 
-    def __init__(self, model: Pi3, *, name: str = "pi3", checkpoint: CheckpointInfo | None = None) -> None:
-        config = model.config
-        super().__init__(
-            model,
-            name=name,
-            patch_size=config.patch_size,
-            num_layers=config.encoder_depth,
-            feature_dim=config.embed_dim,
-            base_targets=PI3_TARGETS,
-            default_image_size=(config.img_size, config.img_size),
-            config=config.to_dict(),
-            checkpoint=checkpoint,
-        )
+    network = Pi3
+    default_name = "pi3"
+    label = "Pi3"
+    network_targets = PI3_TARGETS
 
-    def compute(
+    def run(
         self, images: Tensor, layers: tuple[int, ...], targets: tuple[str, ...]
     ) -> tuple[dict[int, Tensor], dict[str, Tensor]]:
-        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=images.is_cuda):
-            output = self.model(images, layers, confidence=bool(targets))
+        output = self.model(images, layers, confidence=bool(targets))
         return output.features, {target: output.conf for target in targets}
 
 
-def _check_targets(targets: Collection[str] | None) -> None:
-    """Refuse targets Pi3 does not have (before any network is built)."""
-    valid = (*PI3_TARGETS, "min")
-    unknown = [target for target in targets or () if target not in valid]
-    if unknown:
-        raise ValueError(f"unknown targets {unknown} for Pi3; valid targets: {', '.join(valid)}")
-
-
-def build_pi3_teacher(
-    name: str,
-    config: Pi3Config,
-    checkpoint: str | os.PathLike[str] | None,
-    targets: Collection[str] | None = None,
-    seed: int = 0,
-) -> Pi3Teacher:
-    """Build a Pi3 teacher: ``checkpoint``'s weights, else seeded ones. Every target needs the same network."""
-    _check_targets(targets)
-    model, info = build_network(lambda: Pi3(config), checkpoint, seed, lambda m: m.unused_checkpoint_prefixes)
-    return Pi3Teacher(model, name=name, checkpoint=info)
-
-
 register_preset(
-    "pi3", build_pi3_teacher, Pi3Config, default_checkpoint=PI3_CHECKPOINT,
+    "pi3", Pi3Teacher.build, Pi3Config, default_checkpoint=PI3_CHECKPOINT,
     doc="Pi3. ``checkpoint=None`` loads :data:`PI3_CHECKPOINT` (``pretrained=False``: seeded random weights).",
 )
-register_preset("pi3-tiny", build_pi3_teacher, Pi3Config, PI3_TINY, doc="Tiny Pi3 (:data:`PI3_TINY`) for tests; seeded random weights unless ``checkpoint``.")
+register_preset("pi3-tiny", Pi3Teacher.build, Pi3Config, PI3_TINY, doc="Tiny Pi3 (:data:`PI3_TINY`) for tests; seeded random weights unless ``checkpoint``.")

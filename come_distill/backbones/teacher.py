@@ -3,22 +3,26 @@
 A teacher maps a batch of segments ``[B, S, 3, H, W]`` (RGB in [0, 1]) to the patch features
 of some encoder layers and the per-pixel confidence of some targets. Layers are 1-based
 block numbers of the patch encoder; ``min`` is derived here as the per-pixel minimum of
-``depth`` and ``point`` for any teacher that provides both.
+``depth`` and ``point`` for any teacher that provides both. :class:`NetworkTeacher` is the
+teacher of this package's own networks (VGGT, Pi3, DA3, MapAnything) and their presets' builder.
 """
 
 from __future__ import annotations
 
+import os
 from abc import ABC, abstractmethod
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar, TypeVar
 
 import torch
 from torch import Tensor, nn
 
-from come_distill.backbones.checkpoint import CheckpointInfo
+from come_distill.backbones.checkpoint import CheckpointInfo, build_network
 
-__all__ = ["Teacher", "TeacherOutput"]
+__all__ = ["NetworkTeacher", "Teacher", "TeacherOutput"]
+
+T = TypeVar("T", bound="NetworkTeacher")
 
 
 @dataclass
@@ -158,3 +162,96 @@ class Teacher(nn.Module, ABC):
             features={layer: features[layer].float() for layer in layers},
             confidence={target: confidence[target].float() for target in targets},
         )
+
+
+class NetworkTeacher(Teacher):
+    """A :class:`Teacher` around one of this package's networks; :meth:`build` is its presets' builder.
+
+    A subclass names the network and says how one pass reads out (:meth:`run`). The sizes come from the
+    network's ``config``, the targets are checked before anything is built, the weights are ``checkpoint``'s
+    (the keys the network does not build are its ``unused_checkpoint_prefixes``) or seeded ones, and on CUDA
+    :meth:`run` goes under bfloat16 autocast (each network runs its heads in float32 itself).
+    """
+
+    network: ClassVar[Callable[..., nn.Module]]  # network(config), unless make_network says otherwise
+    default_name: ClassVar[str]  # the preset name when none is given
+    label: ClassVar[str]  # the model in messages
+    network_targets: ClassVar[tuple[str, ...]]  # the base targets of the network with every head built
+    unknown_targets: ClassVar[str] = "unknown targets {unknown} for {label}; valid targets: {valid}"
+    strip_prefix: ClassVar[str] = ""  # of checkpoint keys, see checkpoint.build_network
+    rename: ClassVar[Callable[[dict[str, Tensor]], dict[str, Tensor]] | None] = None  # of checkpoint keys
+
+    def __init__(self, model: nn.Module, *, name: str | None = None, checkpoint: CheckpointInfo | None = None) -> None:
+        config: Any = model.config
+        super().__init__(
+            model,
+            name=name or self.default_name,
+            patch_size=config.patch_size,
+            num_layers=self.encoder_depth(config),
+            feature_dim=config.embed_dim,
+            base_targets=self.built_targets(model),
+            default_image_size=(config.img_size, config.img_size),
+            config=config.to_dict(),
+            checkpoint=checkpoint,
+        )
+
+    @staticmethod
+    def encoder_depth(config: Any) -> int:
+        """Blocks of the patch encoder, the teacher's layers."""
+        return config.encoder_depth
+
+    @classmethod
+    def built_targets(cls, model: nn.Module) -> tuple[str, ...]:
+        """The base targets ``model`` was built with (all of them unless a subclass builds heads by target)."""
+        return cls.network_targets
+
+    @classmethod
+    def make_network(cls, config: Any, targets: tuple[str, ...] | None) -> nn.Module:
+        """The network for ``config`` (a subclass may build only the heads ``targets`` need; ``None``: all)."""
+        return cls.network(config)
+
+    @classmethod
+    def check_network_targets(cls, targets: str | Collection[str] | None) -> tuple[str, ...] | None:
+        """Refuse targets the network does not have, before any network is built; returns them as a tuple."""
+        if targets is None:
+            return None
+        targets = (targets,) if isinstance(targets, str) else tuple(targets)
+        valid = cls.network_targets + (("min",) if {"depth", "point"} <= set(cls.network_targets) else ())
+        unknown = [target for target in targets if target not in valid]
+        if unknown:
+            raise ValueError(cls.unknown_targets.format(unknown=unknown, label=cls.label, valid=", ".join(valid)))
+        return targets
+
+    @classmethod
+    def build(
+        cls: type[T],
+        name: str,
+        config: Any,
+        checkpoint: str | os.PathLike[str] | None,
+        targets: str | Collection[str] | None = None,
+        seed: int = 0,
+    ) -> T:
+        """The teacher preset ``name``: ``checkpoint``'s weights, else weights seeded by ``seed``."""
+        targets = cls.check_network_targets(targets)
+        model, info = build_network(
+            lambda: cls.make_network(config, targets),
+            checkpoint,
+            seed,
+            lambda m: m.unused_checkpoint_prefixes,
+            cls.strip_prefix,
+            cls.rename,
+        )
+        return cls(model, name=name, checkpoint=info)
+
+    def compute(
+        self, images: Tensor, layers: tuple[int, ...], targets: tuple[str, ...]
+    ) -> tuple[dict[int, Tensor], dict[str, Tensor]]:
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=images.is_cuda):
+            return self.run(images, layers, targets)
+
+    @abstractmethod
+    def run(
+        self, images: Tensor, layers: tuple[int, ...], targets: tuple[str, ...]
+    ) -> tuple[dict[int, Tensor], dict[str, Tensor]]:
+        """One pass of the network: features ``{layer: [B, S, h, w, C]}`` and confidence ``{target: [B, S, H, W]}``
+        of the (base) ``targets``; with none, only the encoder up to the last layer needs to run."""

@@ -7,20 +7,18 @@ are never built, their checkpoint keys are ignored when loading.
 
 from __future__ import annotations
 
-import os
-from collections.abc import Collection, Iterator, Mapping, Sequence
+from collections.abc import Collection, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from come_distill.backbones.checkpoint import CheckpointInfo, build_network
 from come_distill.backbones.dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
 from come_distill.backbones.dpt import DPTHead
 from come_distill.common.layers import Block, RotaryPositionEmbedding2D, patch_positions
 from come_distill.backbones.registry import register_preset
-from come_distill.backbones.teacher import Teacher
+from come_distill.backbones.teacher import NetworkTeacher
 
 __all__ = ["HEADS", "VGGT", "VGGT_1B_CHECKPOINT", "VGGT_TINY", "Aggregator", "VGGTConfig", "VGGTOutput", "VGGTTeacher"]
 
@@ -343,60 +341,43 @@ class VGGT(nn.Module):
         return predictions
 
 
-class VGGTTeacher(Teacher):
+class VGGTTeacher(NetworkTeacher):
     """A frozen :class:`VGGT` as a teacher: targets ``depth``, ``point`` and ``min`` (heads permitting).
 
     On CUDA the encoder and aggregator run under bfloat16 autocast, the heads in float32.
     """
 
-    def __init__(self, model: VGGT, *, name: str = "vggt", checkpoint: CheckpointInfo | None = None) -> None:
-        config = model.config
-        super().__init__(
-            model,
-            name=name,
-            patch_size=config.patch_size,
-            num_layers=config.encoder_size[1],
-            feature_dim=config.embed_dim,
-            base_targets=model.heads,
-            default_image_size=(config.img_size, config.img_size),
-            config=config.to_dict(),
-            checkpoint=checkpoint,
-        )
+    default_name = "vggt"
+    label = "VGGT"
+    network_targets = HEADS
 
-    def compute(
+    @staticmethod
+    def encoder_depth(config: VGGTConfig) -> int:
+        """Blocks of the DINOv2 encoder."""
+        return config.encoder_size[1]
+
+    @classmethod
+    def built_targets(cls, model: VGGT) -> tuple[str, ...]:
+        """The heads ``model`` was built with."""
+        return model.heads
+
+    @classmethod
+    def make_network(cls, config: VGGTConfig, targets: tuple[str, ...] | None) -> VGGT:
+        """A VGGT with the heads ``targets`` need (``None``: all)."""
+        return VGGT(config, HEADS if targets is None else tuple(h for h in HEADS if h in targets or "min" in targets))
+
+    def run(
         self, images: Tensor, layers: tuple[int, ...], targets: tuple[str, ...]
     ) -> tuple[dict[int, Tensor], dict[str, Tensor]]:
-        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=images.is_cuda):
-            output = self.model(images, layers, heads=targets)
+        output = self.model(images, layers, heads=targets)
         return output.features, {target: output.predictions[f"{PREDICTIONS[target]}_conf"] for target in targets}
 
 
-def heads_for(targets: Sequence[str] | None) -> tuple[str, ...]:
-    """The heads that confidence ``targets`` need (``None``: all)."""
-    if targets is None:
-        return HEADS
-    valid = (*HEADS, "min")
-    unknown = [target for target in targets if target not in valid]
-    if unknown:
-        raise ValueError(f"unknown targets {unknown} for VGGT; valid targets: {', '.join(valid)}")
-    return tuple(head for head in HEADS if head in targets or "min" in targets)
-
-
-def build_vggt_teacher(
-    name: str,
-    config: VGGTConfig,
-    checkpoint: str | os.PathLike[str] | None,
-    targets: Sequence[str] | None = None,
-    seed: int = 0,
-) -> VGGTTeacher:
-    """Build a VGGT teacher with the heads ``targets`` need: ``checkpoint``'s weights, else seeded ones."""
-    heads = heads_for(targets)
-    model, info = build_network(lambda: VGGT(config, heads), checkpoint, seed, lambda m: m.unused_checkpoint_prefixes)
-    return VGGTTeacher(model, name=name, checkpoint=info)
+build_vggt_teacher = VGGTTeacher.build  # the builder presets_trained.py calls for vggt-tiny-synthetic
 
 
 register_preset(
-    "vggt", build_vggt_teacher, VGGTConfig, default_checkpoint=VGGT_1B_CHECKPOINT,
+    "vggt", VGGTTeacher.build, VGGTConfig, default_checkpoint=VGGT_1B_CHECKPOINT,
     doc="VGGT-1B. ``checkpoint=None`` loads :data:`VGGT_1B_CHECKPOINT` (``pretrained=False``: seeded random weights).",
 )
-register_preset("vggt-tiny", build_vggt_teacher, VGGTConfig, VGGT_TINY, doc="Tiny VGGT (:data:`VGGT_TINY`) for tests; seeded random weights unless ``checkpoint``.")
+register_preset("vggt-tiny", VGGTTeacher.build, VGGTConfig, VGGT_TINY, doc="Tiny VGGT (:data:`VGGT_TINY`) for tests; seeded random weights unless ``checkpoint``.")
