@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from come_distill.evaluation.masks import expand_mask_to_patches, iou, merge_mask
-from come_distill.training.visualize import (
+from come_distill.evaluation.pictures import (
     LABEL_HEIGHT,
     LABEL_WIDTH,
     PREDICTOR_ONLY_TINT,

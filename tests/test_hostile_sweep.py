@@ -11,7 +11,8 @@ import yaml
 
 from come_distill.sweep.cli import main
 from come_distill.sweep.grid import Run
-from come_distill.sweep.report import Entry, best_variant, write_summary
+from come_distill.sweep.aggregate import Entry, best_variant
+from come_distill.sweep.report import write_summary
 from come_distill.sweep.runner import Outcome
 from synthetic_cache import make_cache
 

@@ -22,13 +22,14 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from come_distill.cache.cli import _count, _image_size
+from come_distill.cache.options import count as _count, image_size as _image_size
 from come_distill.common.errors import DEBUG_FLAG, run_command
 from come_distill.evaluation.masks import MERGE_RATIOS
+from come_distill.evaluation.plots import save_figure
 from come_distill.merging import MODES
 from come_distill.accelerate.data import SPLIT_CHOICES
 from come_distill.accelerate.depth import DEFAULT_MAX_DEPTH
-from come_distill.accelerate.figures import error_vs_speedup, frames_figure, save_figure
+from come_distill.accelerate.figures import error_vs_speedup, frames_figure
 from come_distill.accelerate.report import aggregate, write_atomic, write_results_csv, write_summary
 from come_distill.accelerate.run import AccelerateConfig, RunResult, Setup, prepare, run
 from come_distill.accelerate.scorers import available

@@ -1,23 +1,21 @@
 """Figures of a come-accelerate run: error against speedup (the paper's trade-off figure) and a few frames.
 
-Plain matplotlib Figures rendered by Agg (no pyplot state); the builders return the Figure so that
-what it plots can be read back before it is saved.
+Plain matplotlib Figures rendered by Agg (no pyplot state); the builders return the Figure, which the command
+saves with `evaluation.plots.save_figure`.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
 from torch import Tensor
 
-__all__ = ["ERROR_KEY", "FrameView", "X_AXES", "error_vs_speedup", "frames_figure", "save_figure"]
+__all__ = ["ERROR_KEY", "FrameView", "X_AXES", "error_vs_speedup", "frames_figure"]
 
 ERROR_KEY = "vs_dense_l1_all"
 """The y of the trade-off figure: L1 of the merged depth against the dense depth, all valid pixels."""
@@ -98,10 +96,3 @@ def frames_figure(view: FrameView) -> Figure:
         ax.set_axis_off()
     fig.suptitle(f"{view.key}, p = {view.p:g} (red: merged patches)", fontsize=9)
     return fig
-
-
-def save_figure(fig: Figure, path: Path) -> None:
-    """Render to PNG through a temporary name and a rename."""
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    os.replace(tmp, path)

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from come_distill.evaluation.statistics import t_975
+from come_distill.evaluation.tables import markdown_table, mean_pm
 from come_distill.accelerate.depth import PIXEL_SETS
 
 __all__ = [
@@ -23,7 +24,6 @@ __all__ = [
     "ERROR_KEYS",
     "REFERENCES",
     "aggregate",
-    "format_group",
     "mean_ci",
     "read_results_csv",
     "write_atomic",
@@ -45,11 +45,6 @@ COST_KEYS = ("speedup", "dense_ms", "merged_ms", "flop_ratio", "flop_ratio_theor
 """Per-row cost figures (measured on the timing segments, not averaged over all)."""
 
 _HEAD = ("scorer", "p", "group", "segments", "merged_share", "token_ratio", *COST_KEYS)
-
-
-def format_group(group: Sequence[int]) -> str:
-    """(3, 3) -> '3x3'."""
-    return f"{group[0]}x{group[1]}"
 
 
 def mean_ci(values: Iterable[float]) -> tuple[float, float]:
@@ -120,24 +115,16 @@ def read_results_csv(path: Path) -> list[dict[str, Any]]:
     return [{k: v if k in text else int(v) if k == "segments" else float(v) for k, v in r.items()} for r in rows]
 
 
-def _pm(row: Mapping[str, Any], key: str) -> str:
-    mean, half = row[key], row[f"{key}_ci"]
-    if not math.isfinite(mean):
-        return "–"
-    return f"{mean:.4f}" if not math.isfinite(half) else f"{mean:.4f} ± {half:.4f}"
-
-
 def _table(rows: Sequence[Mapping[str, Any]], ref: str) -> list[str]:
     head = ["scorer", "p", "merged", "speedup", "FLOPs (theory)",
             *(f"{m} {s}" for m in ("L1", "δ<1.25") for s in ("unmerged", "all"))]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for row in rows:
-        timed = f"{row['speedup']:.2f}x" if math.isfinite(row["speedup"]) else "–"
-        cells = [row["scorer"], f"{row['p']:g}", f"{row['merged_share']:.2f}", timed,
-                 f"{row['flop_ratio']:.3f} ({row['flop_ratio_theory']:.3f})",
-                 *(_pm(row, f"{ref}_{m}_{s}") for m in ("l1", "delta") for s in ("unmerged", "all"))]
-        lines.append("| " + " | ".join(cells) + " |")
-    return lines
+    return markdown_table(head, (
+        [row["scorer"], f"{row['p']:g}", f"{row['merged_share']:.2f}",
+         f"{row['speedup']:.2f}x" if math.isfinite(row["speedup"]) else "–",
+         f"{row['flop_ratio']:.3f} ({row['flop_ratio_theory']:.3f})",
+         *(mean_pm(row, f"{ref}_{m}_{s}") for m in ("l1", "delta") for s in ("unmerged", "all"))]
+        for row in rows
+    ))
 
 
 def write_summary(path: Path, rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any]) -> None:

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+import math
+from collections.abc import Iterable, Mapping, Sequence
 
-from come_distill.evaluation.evaluate import BASELINE_LABELS
+from come_distill.evaluation.scorers import BASELINE_LABELS
 from come_distill.evaluation.masks import MERGE_RATIOS
 
-__all__ = ["format_table", "markdown_table"]
+__all__ = ["format_table", "markdown_table", "mean_pm"]
 
 
 def markdown_table(head: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
@@ -15,6 +16,14 @@ def markdown_table(head: Sequence[str], rows: Iterable[Sequence[str]]) -> list[s
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(cells) + " |" for cells in rows]
     return lines
+
+
+def mean_pm(values: Mapping[str, float], key: str) -> str:
+    """`values[key]` ± its 95% half-width `values[key + "_ci"]` to 4 decimals (– without a mean, no ± without a width)."""
+    mean, half = values[key], values[f"{key}_ci"]
+    if not math.isfinite(mean):
+        return "–"
+    return f"{mean:.4f}" if not math.isfinite(half) else f"{mean:.4f} ± {half:.4f}"
 
 
 def format_table(rows: dict[str, dict[str, float]], ratios: tuple[float, ...] = MERGE_RATIOS) -> str:

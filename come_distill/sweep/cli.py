@@ -22,6 +22,7 @@ from come_distill.cache.reader import Cache
 from come_distill.evaluation.evaluate import evaluate_baselines
 from come_distill.evaluation.tables import format_table
 from come_distill.evaluation.masks import MERGE_RATIOS
+from come_distill.evaluation.masks import format_group, parse_group
 from come_distill.sweep.grid import (
     GROUP_KEY,
     Run,
@@ -29,14 +30,14 @@ from come_distill.sweep.grid import (
     SweepSpec,
     check_runs,
     expand,
-    format_group,
     load_spec,
     parse_grid,
-    parse_group,
     split_values,
 )
 from come_distill.sweep.downstream import add_downstream
-from come_distill.sweep.report import Entry, aggregate, plot_iou_vs_p, plot_loss_curves, write_results_csv, write_summary
+from come_distill.sweep.aggregate import Entry, aggregate
+from come_distill.sweep.plots import plot_iou_vs_p, plot_loss_curves
+from come_distill.sweep.report import write_results_csv, write_summary
 from come_distill.sweep.runner import LOG, Outcome, command, execute, plan
 from come_distill.sweep.scoring import SPLIT, baseline_rows, run_metrics
 from come_distill.sweep.worker import read_result

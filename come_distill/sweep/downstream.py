@@ -22,10 +22,11 @@ from torchmetrics.functional import spearman_corrcoef
 
 from come_distill.accelerate.report import aggregate
 from come_distill.accelerate.run import AccelerateConfig, prepare, run
-from come_distill.accelerate.figures import save_figure
 from come_distill.cache.reader import Cache
+from come_distill.evaluation.plots import save_figure
+from come_distill.evaluation.tables import markdown_table, mean_pm
 from come_distill.sources.datasets import LAYOUTS
-from come_distill.sweep.report import Entry
+from come_distill.sweep.aggregate import Entry
 from come_distill.sweep.scoring import SPLIT
 
 __all__ = ["COLUMNS", "RATIO", "GROUP", "accelerate_config", "add_downstream", "downstream_metrics"]
@@ -114,23 +115,17 @@ def _spearman(x: list[float], y: list[float]) -> float:
     return float(spearman_corrcoef(torch.tensor(x, dtype=torch.float64), torch.tensor(y, dtype=torch.float64)))
 
 
-def _cell(metrics: dict[str, float], key: str) -> str:
-    mean, half = metrics[key], metrics[f"{key}_ci"]
-    return "–" if not math.isfinite(mean) else f"{mean:.4f}" + (f" ± {half:.4f}" if math.isfinite(half) else "")
-
-
 def _summary(points: list[tuple[Entry, dict[str, float]]], baselines: dict[str, dict[str, float]]) -> list[str]:
     head = ["run", "IoU@0.5", "L1 vs dense", "δ<1.25 vs dense", "L1 vs truth", "δ<1.25 vs truth"]
     title = f"## downstream: merged depth at p = {RATIO:g}, {GROUP[0]}x{GROUP[1]} (come-accelerate, {SPLIT} split)"
     lines = ["", title,
              "", "Each run's best checkpoint merges its teacher; depth errors of the merged model over all valid "
              "pixels (mean ± 95% half-width over segments). Baselines: the teacher's own confidence (oracle) and "
-             "random merging.", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for entry, m in points:
-        iou = entry.metrics.get(f"iou@{RATIO:g}", math.nan)
-        lines.append("| " + " | ".join([entry.run.name, f"{iou:.3f}", *(_cell(m, k) for k in METRICS)]) + " |")
-    for name, m in baselines.items():
-        lines.append("| " + " | ".join([f"baseline: {name}", "–", *(_cell(m, k) for k in METRICS)]) + " |")
+             "random merging.", ""]
+    rows = [[entry.run.name, f"{entry.metrics.get(f'iou@{RATIO:g}', math.nan):.3f}", *(mean_pm(m, k) for k in METRICS)]
+            for entry, m in points]
+    rows += [[f"baseline: {name}", "–", *(mean_pm(m, k) for k in METRICS)] for name, m in baselines.items()]
+    lines += markdown_table(head, rows)
     rho = _spearman([e.metrics.get(f"iou@{RATIO:g}", math.nan) for e, _ in points], [m[METRICS[0]] for _, m in points])
     told = "– (fewer than 3 runs)" if math.isnan(rho) else f"{rho:+.2f} (negative: higher IoU, less depth lost)"
     lines += ["", f"Spearman correlation over runs of IoU@{RATIO:g} and L1 vs dense: {told}"]

@@ -6,7 +6,6 @@ import difflib
 import hashlib
 import itertools
 import json
-import re
 from argparse import ArgumentError
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -16,6 +15,7 @@ import yaml
 from jsonargparse import Namespace
 from lightning.pytorch.cli import LightningArgumentParser
 
+from come_distill.evaluation.masks import format_group, parse_group
 from come_distill.training.cli import DistillCLI, come_train
 
 __all__ = [
@@ -26,10 +26,8 @@ __all__ = [
     "check_runs",
     "expand",
     "fingerprint",
-    "format_group",
     "load_spec",
     "parse_grid",
-    "parse_group",
     "split_values",
 ]
 
@@ -59,19 +57,6 @@ def split_values(text: str) -> list[str]:
     if any(not v for v in values):
         raise SweepError(f"empty value in {text!r}")
     return values
-
-
-def parse_group(text: str) -> tuple[int, int]:
-    """`3x3` (or `[3, 3]`) -> (3, 3)."""
-    match = re.fullmatch(r"\s*\[?\s*(\d+)\s*[x,]\s*(\d+)\s*\]?\s*", text)
-    if not match or min(int(match[1]), int(match[2])) < 1:
-        raise SweepError(f"group {text!r} is not of the form AxB (e.g. 3x3)")
-    return int(match[1]), int(match[2])
-
-
-def format_group(group: tuple[int, int] | list[int]) -> str:
-    """(3, 3) -> `3x3`."""
-    return f"{group[0]}x{group[1]}"
 
 
 def cli_value(key: str, value: Any) -> str:

@@ -1,0 +1,65 @@
+"""Figure helpers of every report: an axis that keeps what it was given to draw, and an atomic PNG save.
+
+Figures are plain matplotlib Figures rendered by Agg (no pyplot state). A figure's sidecar JSON (same name, .json)
+is written from the data its panels were given, so a test reads the plotted numbers without reading matplotlib.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+
+__all__ = ["Panel", "save_figure"]
+
+
+class Panel:
+    """One Axes and what it was given: labelled lines (with their error bars) and unlabelled background lines."""
+
+    def __init__(self, ax: Axes) -> None:
+        self.ax = ax
+        self.texts = {"title": "", "xlabel": "", "ylabel": ""}
+        self.lines: list[dict[str, Any]] = []
+        self.background: list[dict[str, list[float]]] = []
+
+    def set(self, **properties: Any) -> None:
+        """`Axes.set`, keeping the title and axis labels for the sidecar."""
+        self.texts.update({k: v for k, v in properties.items() if k in self.texts})
+        self.ax.set(**properties)
+
+    def plot(self, x: Sequence[float], y: Sequence[float], label: str | None = None, **style: Any) -> None:
+        """A line; without a label it is background (no legend entry), as the faint raw curve behind a smoothed one."""
+        self.ax.plot(x, y, label=label, **style)
+        data = {"x": [float(v) for v in x], "y": [float(v) for v in y]}
+        if label is None:
+            self.background.append(data)
+        else:
+            self.lines.append({"label": label, "linestyle": style.get("linestyle", "-"), **data, "yerr": None})
+
+    def errorbar(
+        self, x: Sequence[float], y: Sequence[float], low: Sequence[float], high: Sequence[float], label: str,
+        **style: Any,
+    ) -> None:
+        """A labelled line with a bar from `low` to `high` at each point."""
+        below, above = [m - lo for m, lo in zip(y, low)], [hi - m for m, hi in zip(y, high)]
+        self.ax.errorbar(x, y, yerr=[below, above], label=label, **style)
+        self.lines.append({"label": label, "linestyle": "-", "x": [float(v) for v in x], "y": [float(v) for v in y],
+                           "yerr": [[float(lo), float(hi)] for lo, hi in zip(low, high)]})
+
+    def to_json(self) -> dict[str, Any]:
+        """The panel's title, axis labels, labelled lines and background lines."""
+        return {**self.texts, "lines": self.lines, "background": self.background}
+
+
+def save_figure(fig: Figure, path: Path, sidecar: Mapping[str, Any] | None = None) -> None:
+    """Render to PNG through a temporary name and a rename; with `sidecar`, also write it as PATH.json."""
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    os.replace(tmp, path)
+    if sidecar is not None:
+        path.with_suffix(".json").write_text(json.dumps(sidecar, indent=1))
