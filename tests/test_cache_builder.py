@@ -211,6 +211,35 @@ def test_command_line_builds_verifies_and_reports(dataset, tmp_path, capsys):
     assert "outside" in capsys.readouterr().err
 
 
+def _shards(out):
+    return [(s["name"], s["sha256"]) for split in read_manifest(out)["splits"].values() for s in split["shards"]]
+
+
+def test_a_config_file_gives_the_same_cache_as_the_flags_and_a_later_flag_overrides_it(dataset, tmp_path, capsys):
+    flags = ["--model", "vggt-tiny", "--layer", "4", "--data", str(dataset), "--image-size", "112x140",
+             "--segment-length", "4", "--workers", "0", "--device", "cpu", "--shard-size", "150kB",
+             "--max-segments", "2"]
+    config_file = tmp_path / "cache.yaml"
+    config_file.write_text(f"model: vggt-tiny\nlayers: [4]\ndata: {dataset}\nimage_size: 112x140\n"
+                           "segment_length: 4\nworkers: 0\ndevice: cpu\nshard_bytes: 150kB\nmax_segments: 1\n")
+    assert come_cache([*flags, "--out", str(tmp_path / "flags")]) == 0
+    assert come_cache(["--config", str(config_file), "--max-segments", "2", "--out", str(tmp_path / "file")]) == 0
+    assert _shards(tmp_path / "file") == _shards(tmp_path / "flags")
+    assert read_manifest(tmp_path / "file")["source"]["max_segments"] == 2  # the flag after --config wins
+    capsys.readouterr()
+    assert come_cache(["--config", str(config_file), "--out", str(tmp_path / "plan"), "--plan"]) == 0
+    assert "plan: 3 segments" in capsys.readouterr().err  # the file's max_segments 1: one per split
+
+
+def test_an_unknown_config_key_is_a_clear_error(tmp_path, capsys):
+    config_file = tmp_path / "cache.yaml"
+    config_file.write_text("layers: [4]\nshard_size_typo: 1GB\n")
+    with pytest.raises(SystemExit) as exit_info:
+        come_cache(["--config", str(config_file), "--data", "d", "--out", str(tmp_path / "never")])
+    assert exit_info.value.code == 2 and "shard_size_typo" in capsys.readouterr().err
+    assert not (tmp_path / "never").exists()
+
+
 def test_a_generic_teacher_gives_the_same_cache_as_the_native_path(dataset, reference_build, tmp_path):
     full, _ = reference_build
     native = build("vggt-tiny", targets=["depth", "point"])
