@@ -1,4 +1,4 @@
-"""Scorers for the merging runtime: a trained predictor, and the baselines of ``come_distill.evaluation.evaluate``.
+"""Scorers for the merging runtime: a trained predictor, and the baselines of ``come_distill.evaluation.scorers``.
 
 A scorer maps the patch features at layer L ``[B, S, h, w, C]`` to *activated* scores ``[B, S, h, w]``
 (higher = more confident = kept), what ``run_merged`` takes. The evaluation's scorers also take the
@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from come_distill.evaluation.evaluate import BASELINES, predictor_scorer
+from come_distill.evaluation.scorers import BASELINES, predictor_scorer
 from come_distill.predictor import ConfidencePredictor
 
 __all__ = ["PREDICTOR", "Scorer", "SegmentScorer", "TINY_PREDICTOR", "available", "make_scorer"]

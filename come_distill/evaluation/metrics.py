@@ -1,17 +1,18 @@
-"""torchmetrics Metrics: merge-mask IoU against the teacher at each merge ratio, and per-segment Spearman."""
+"""torchmetrics Metrics: merge-mask IoU against the teacher at each merge ratio, per-segment Spearman, and both
+together as `ScorerMetrics`, the one evaluation of every scorer (training's validate/test, sweeps, baselines)."""
 
 from __future__ import annotations
 
 import torch
 from torch import Tensor
-from torchmetrics import Metric
+from torchmetrics import Metric, MetricCollection
 from torchmetrics.functional import spearman_corrcoef
 from torchmetrics.utilities import dim_zero_cat
 
 from come_distill.evaluation.statistics import Z_95, t_interval
 from come_distill.evaluation.masks import MERGE_RATIOS, iou, merge_mask
 
-__all__ = ["Z_95", "MergeMaskIoU", "SegmentSpearman"]
+__all__ = ["Z_95", "MergeMaskIoU", "ScorerMetrics", "SegmentSpearman"]
 
 
 class MergeMaskIoU(Metric):
@@ -75,3 +76,16 @@ class SegmentSpearman(Metric):
     def compute(self) -> Tensor:
         """Mean per-segment Spearman correlation."""
         return dim_zero_cat(self.rho).mean()
+
+
+class ScorerMetrics(MetricCollection):
+    """MergeMaskIoU and SegmentSpearman of one scorer over segments: ``update(activated_scores, target)``.
+
+    ``compute()`` gives one flat dict, each name after ``prefix``: the IoU keys (``iou@{p}``, ``iou@{p}_ci_low``,
+    ``_ci_high``, ``iou_mean``), then ``spearman``; synced across processes as each metric is.
+    """
+
+    def __init__(self, ratios: tuple[float, ...] = MERGE_RATIOS, group: tuple[int, int] = (3, 3),
+                 prefix: str | None = None) -> None:
+        super().__init__({"iou": MergeMaskIoU(ratios, group), "spearman": SegmentSpearman()}, prefix=prefix,
+                         compute_groups=False)

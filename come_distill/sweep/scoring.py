@@ -9,9 +9,11 @@ from typing import Any
 import torch
 
 from come_distill.cache.reader import Cache
-from come_distill.evaluation.evaluate import BASELINE_LABELS, BASELINES, evaluate_baselines, evaluate_scorer, predictor_scorer
-from come_distill.export.cli import load_predictor
-from come_distill.sweep.grid import Run, format_group
+from come_distill.evaluation.evaluate import evaluate_baselines, evaluate_scorer
+from come_distill.evaluation.scorers import BASELINE_LABELS, BASELINES, predictor_scorer
+from come_distill.predictor.io import load_predictor
+from come_distill.evaluation.masks import format_group
+from come_distill.sweep.grid import Run
 
 __all__ = ["FEATURE_BASELINES", "SPLIT", "baseline_rows", "evaluate_checkpoint", "run_metrics"]
 
