@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from come_distill.backbones.registry import register_teacher
-from come_distill.backbones.vggt import VGGT_TINY, VGGTConfig, VGGTTeacher, build_vggt_teacher
+from come_distill.backbones.vggt import VGGT_TINY, VGGTConfig, VGGTTeacher
 
 __all__ = ["VGGT_TINY_SYNTHETIC_CHECKPOINT", "vggt_tiny_synthetic"]
 
@@ -22,10 +22,10 @@ def vggt_tiny_synthetic(
     checkpoint: str | os.PathLike[str] | None = None, *, targets: Sequence[str] | None = None, **overrides: Any
 ) -> VGGTTeacher:
     """``vggt-tiny`` trained on generated scenes, target ``depth`` only; the shipped weights unless ``checkpoint``."""
-    targets = ("depth",) if targets is None else tuple(targets)
+    targets = ("depth",) if targets is None else (targets,) if isinstance(targets, str) else tuple(targets)
     if set(targets) != {"depth"}:
         raise ValueError(
             f"vggt-tiny-synthetic has a trained depth head only; valid targets: depth (got {list(targets)})"
         )
     config = VGGTConfig(**{**VGGT_TINY, **overrides})
-    return build_vggt_teacher("vggt-tiny-synthetic", config, checkpoint or VGGT_TINY_SYNTHETIC_CHECKPOINT, targets)
+    return VGGTTeacher.build("vggt-tiny-synthetic", config, checkpoint or VGGT_TINY_SYNTHETIC_CHECKPOINT, targets)

@@ -373,9 +373,6 @@ class VGGTTeacher(NetworkTeacher):
         return output.features, {target: output.predictions[f"{PREDICTIONS[target]}_conf"] for target in targets}
 
 
-build_vggt_teacher = VGGTTeacher.build  # the builder presets_trained.py calls for vggt-tiny-synthetic
-
-
 register_preset(
     "vggt", VGGTTeacher.build, VGGTConfig, default_checkpoint=VGGT_1B_CHECKPOINT,
     doc="VGGT-1B. ``checkpoint=None`` loads :data:`VGGT_1B_CHECKPOINT` (``pretrained=False``: seeded random weights).",
