@@ -74,7 +74,8 @@ class BuildConfig:
     layout: str | None = field(default=None, metadata=flag("override detection", choices=LAYOUTS))
     camera: str | None = field(default=None, metadata=flag("TartanAir camera (v1: left, right; v2: lcam_front, ...)"))
     format: str = field(default="wds", metadata=flag("webdataset tar or HDF5 shards", choices=sorted(FORMATS)))
-    shard_bytes: int = field(default=SHARD_BYTES, metadata=flag("bytes per shard (1GB)", "--shard-size", type=options.parse_size))
+    shard_bytes: int = field(
+        default=SHARD_BYTES, metadata=flag("bytes per shard (1GB)", "--shard-size", type=options.parse_size))
     feature_dtype: str = field(default="float16", metadata=flag(choices=FEATURE_DTYPES))
     device: str = field(default="auto", metadata=flag("auto (this rank's GPU, else CPU), cpu, cuda, cuda:1, ..."))
     batch_size: int = field(default=1, metadata=flag("segments per teacher forward pass", type=options.count(1)))
@@ -90,7 +91,8 @@ class BuildConfig:
         default=(), metadata=flag("environments for validation (instead of --split)", nargs="*"))
     test_envs: Sequence[str] = field(default=(), metadata=flag("environments for test (instead of --split)", nargs="*"))
     seed: int = field(default=0, metadata=flag("seed of the split and of --max-segments", type=int))
-    max_segments: int | None = field(default=None, metadata=flag("at most this many segments per split", type=options.count(0)))
+    max_segments: int | None = field(
+        default=None, metadata=flag("at most this many segments per split", type=options.count(0)))
     strict: bool = field(
         default=False, metadata=flag("stop on an unreadable image instead of skipping", action="store_true"))
     rank: int = field(default=0, metadata=flag("this process (torchrun sets it)", env="RANK", type=int))
@@ -223,7 +225,9 @@ def plan_segments(cfg: BuildConfig, not_followed: list[str] | None = None) -> tu
     return layout, segments
 
 
-def cache_settings(cfg: BuildConfig, teacher: Teacher, layout: str, segments: dict[str, list[Segment]]) -> CacheSettings:
+def cache_settings(
+    cfg: BuildConfig, teacher: Teacher, layout: str, segments: dict[str, list[Segment]]
+) -> CacheSettings:
     """The settings of the cache `cfg` builds from `segments` with `teacher` (its geometry and description)."""
     image_size = tuple(cfg.image_size or teacher.default_image_size)
     patch = teacher.patch_size

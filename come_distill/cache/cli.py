@@ -30,7 +30,8 @@ def _parser() -> ArgumentParser:
         "and patch-pooled confidence for distillation (schema come-cache/1).",
     )
     p.add_argument("--config", action=ActionConfigFile,
-                   help="a YAML file of BuildConfig fields (data, out, layers, shard_bytes, ...); later flags override it")
+                   help="a YAML file of BuildConfig fields (data, out, layers, shard_bytes, ...); "
+                   "later flags override it")
     p.add_argument("--verify", metavar="DIR|URL", help="check every shard of an existing cache and exit")
     p.add_argument("--plan", action="store_true",
                    help="print the segments, frames, bytes and free space the build would take, and exit")

@@ -13,7 +13,14 @@ from pathlib import Path
 from typing import Any
 
 from come_distill.cache import remote
-from come_distill.cache.format import MANIFEST, CacheError, CacheSettings, CorruptShardError, parse_manifest, read_manifest
+from come_distill.cache.format import (
+    MANIFEST,
+    CacheError,
+    CacheSettings,
+    CorruptShardError,
+    parse_manifest,
+    read_manifest,
+)
 from come_distill.common.hashing import file_sha256
 
 __all__ = ["Cache", "ShardRecord"]
