@@ -25,6 +25,7 @@ from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 from come_distill.accelerate.cost import interleaved, paired_ratio, sync  # noqa: E402  (the one timing loop)
 from come_distill.backbones.vggt import VGGT  # noqa: E402
 from come_distill.cache.builder import resolve_device  # noqa: E402
+from come_distill.cache.format import CacheSettings  # noqa: E402
 from come_distill.cache.writer import CacheWriter  # noqa: E402
 
 __all__ = [
@@ -167,21 +168,13 @@ def write_learnable_cache(
     channel_scale = np.exp(0.5 * rng.standard_normal(dim)).astype(np.float32)
     direction = (rng.standard_normal(dim) / np.sqrt(dim)).astype(np.float32)
     (h, w), s = grid, segment_length
-    header = {
-        "backbone": {"name": "synthetic", "config": {"dim": dim, "seed": seed}, "checkpoint": None},
-        "layers": [4],
-        "feature_dim": dim,
-        "patch_size": 14,
-        "image_size": [h * 14, w * 14],
-        "grid": [h, w],
-        "targets": ["depth"],
-        "feature_dtype": feature_dtype,
-        "segment_length": s,
-        "frame_step": 1,
-        "format": fmt,
-        "source": {"dataset": "synthetic", "root": None},
-    }
-    with CacheWriter(root, header, shard_bytes=shard_bytes) as writer:
+    settings = CacheSettings(
+        backbone={"name": "synthetic", "config": {"dim": dim, "seed": seed}, "checkpoint": None},
+        layers=(4,), feature_dim=dim, patch_size=14, image_size=(h * 14, w * 14), grid=(h, w), targets=("depth",),
+        feature_dtype=feature_dtype, segment_length=s, frame_step=1, format=fmt,
+        source={"dataset": "synthetic", "root": None},
+    )
+    with CacheWriter(root, settings, shard_bytes=shard_bytes) as writer:
         for split, count in counts.items():
             for index in range(count):
                 features = rng.standard_normal((s, h, w, dim), dtype=np.float32) * channel_scale
