@@ -23,6 +23,7 @@ from torchmetrics.functional import spearman_corrcoef
 from come_distill.accelerate.report import aggregate
 from come_distill.accelerate.run import AccelerateConfig, prepare, run
 from come_distill.cache.reader import Cache
+from come_distill.evaluation.masks import format_group
 from come_distill.evaluation.plots import save_figure
 from come_distill.evaluation.tables import markdown_table, mean_pm
 from come_distill.sources.datasets import LAYOUTS
@@ -117,7 +118,7 @@ def _spearman(x: list[float], y: list[float]) -> float:
 
 def _summary(points: list[tuple[Entry, dict[str, float]]], baselines: dict[str, dict[str, float]]) -> list[str]:
     head = ["run", "IoU@0.5", "L1 vs dense", "δ<1.25 vs dense", "L1 vs truth", "δ<1.25 vs truth"]
-    title = f"## downstream: merged depth at p = {RATIO:g}, {GROUP[0]}x{GROUP[1]} (come-accelerate, {SPLIT} split)"
+    title = f"## downstream: merged depth at p = {RATIO:g}, {format_group(GROUP)} (come-accelerate, {SPLIT} split)"
     lines = ["", title,
              "", "Each run's best checkpoint merges its teacher; depth errors of the merged model over all valid "
              "pixels (mean ± 95% half-width over segments). Baselines: the teacher's own confidence (oracle) and "
@@ -152,7 +153,7 @@ def iou_vs_depth_error(points: list[tuple[Entry, dict[str, float]]], baselines: 
 
 def add_downstream(out: Path, entries: list[Entry]) -> None:
     """Measure every finished run downstream and add it to results.csv, summary.md and iou_vs_depth_error.png."""
-    group = f"{GROUP[0]}x{GROUP[1]}"
+    group = format_group(GROUP)
     chosen = [e for e in entries if e.group == group] or entries
     seen: dict[str, Entry] = {}
     for entry in chosen:
