@@ -23,11 +23,12 @@ from typing import Any
 import torch
 from common import Result, interleaved, main, paired_ratio, sync, write_learnable_cache
 
+from come_distill.training.batch_ring import RingCacheDataModule
 from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.module import DistillModule
 
 TARGET = 0.90
-# (shard format, feature dtype, through data.batch_ring) of each row
+# (shard format, feature dtype, through the batch ring: RingCacheDataModule) of each row
 VARIANTS = (("wds", "float16", False), ("h5", "float16", False), ("wds", "int8", False), ("wds", "float16", True))
 
 
@@ -98,7 +99,7 @@ def run(quick: bool, device: torch.device, variants: tuple[tuple[str, str, bool]
         root = write_learnable_cache(
             work, fmt, {"train": segments}, dim, grid, length, feature_dtype=dtype, shard_bytes=shard_bytes
         )
-        data = CacheDataModule(str(root), batch_size=batch, num_workers=workers, batch_ring=ring)
+        data = (RingCacheDataModule if ring else CacheDataModule)(str(root), batch_size=batch, num_workers=workers)
         stream = iter(data.train_dataloader())
         times: dict[str, list[float]] = {"shards": [], "memory": []}
         moved: list[int] = []  # bytes of each timed batch as the workers hand it over
@@ -119,7 +120,7 @@ def run(quick: bool, device: torch.device, variants: tuple[tuple[str, str, bool]
         results.append(
             Result(
                 f"3. training steps/s from {fmt} shards{' (int8 features)' if dtype == 'int8' else ''}"
-                f"{' through data.batch_ring' if ring else ''} / from memory",
+                f"{' through RingCacheDataModule' if ring else ''} / from memory",
                 f"{ratio:.3f}",
                 f">= {TARGET:.2f}",
                 ratio >= TARGET,

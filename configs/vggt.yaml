@@ -25,7 +25,6 @@ model:
   lr: 1.0e-3
   min_lr: 1.0e-6
   weight_decay: 0.01
-  max_steps: 2000
   group: [3, 3]
 data:
   cache_dir: cache/vggt-l15
@@ -35,5 +34,5 @@ data:
   num_workers: 4
   crop_segment: true
   permute_segment: true
-  # batch_ring: true   # reusable page-locked batch buffers (about 4 batches of RAM a worker); see
-  #                    # docs/benchmarks.md, figure 3, for when the input pipeline is what limits a GPU
+  # Reusable page-locked batch buffers (about 4 batches of RAM a worker; docs/benchmarks.md, figure 3, for
+  # when the input pipeline is what limits a GPU): add --data come_distill.training.batch_ring.RingCacheDataModule

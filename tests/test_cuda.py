@@ -11,8 +11,10 @@ import torch
 
 from come_distill.backbones import build
 from come_distill.cache.builder import BuildConfig, build_cache
-from come_distill.training.batch_ring import BatchRing
-from come_distill.cache.reader import Cache, dequantize, read_shard
+from come_distill.training.batch_ring import BatchRing, RingCacheDataModule
+from come_distill.cache.reader import Cache
+from come_distill.cache.shards import read_shard
+from come_distill.cache.stream import dequantize
 from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.cli import DistillCLI
 from come_distill.training.module import DistillModule
@@ -82,12 +84,12 @@ def test_batch_ring_slots_are_page_locked_while_registered():
     assert not any(buffer.is_pinned() for buffer in ring.buffers)
 
 
-@pytest.mark.parametrize("ring", ["false", "true"])
-def test_bf16_mixed_fit_on_the_gpu_learns_and_tests(tmp_path, ring):
+@pytest.mark.parametrize("data_class", [CacheDataModule, RingCacheDataModule])
+def test_bf16_mixed_fit_on_the_gpu_learns_and_tests(tmp_path, data_class):
     root = make_cache(tmp_path / "cache", counts={"train": 48, "val": 12, "test": 24})
-    run = DistillCLI(DistillModule, CacheDataModule, args=[
+    run = DistillCLI(DistillModule, data_class, args=[
         "fit", "--seed_everything", "0", "--data.cache_dir", str(root),
-        "--data.num_workers", "2", "--data.batch_size", "4", "--data.batch_ring", ring,
+        "--data.num_workers", "2", "--data.batch_size", "4",
         "--model.latent_dim", "32", "--model.num_pairs", "4096", "--model.lr", "3e-3",
         "--trainer.accelerator", "gpu", "--trainer.devices", "1", "--trainer.precision", "bf16-mixed",
         "--trainer.max_steps", "150", "--trainer.val_check_interval", "50",

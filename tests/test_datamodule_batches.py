@@ -13,9 +13,12 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from come_distill.training.batch_ring import BatchRing, RingLoader
-from come_distill.cache.reader import Cache, SegmentStream, read_shard
-from come_distill.training.datamodule import CacheDataModule, SegmentAugment, collate
+from come_distill.cache.reader import Cache
+from come_distill.cache.shards import read_shard
+from come_distill.cache.stream import SegmentStream
+from come_distill.training.augment import SegmentAugment, collate
+from come_distill.training.batch_ring import BatchRing, RingCacheDataModule, RingLoader
+from come_distill.training.datamodule import CacheDataModule
 from synthetic_cache import make_cache
 
 
@@ -109,7 +112,7 @@ def test_training_batches_read_only_their_window_and_equal_the_full_segments_cut
 def test_batch_ring_gives_the_same_batches_as_the_ordinary_loader(tmp_path, fmt, dtype, workers):
     root = make_cache(tmp_path / "cache", fmt, counts={"train": 10}, segment_length=6, feature_dtype=dtype)
     plain = CacheDataModule(str(root), batch_size=2, num_workers=workers)
-    ringed = CacheDataModule(str(root), batch_size=2, num_workers=workers, batch_ring=True)
+    ringed = RingCacheDataModule(str(root), batch_size=2, num_workers=workers)
     loader = ringed.train_dataloader()
     assert isinstance(loader, RingLoader) and len(loader.ring.buffers) == (4 * workers if workers else 3)
     expected, got = iter(plain.train_dataloader()), iter(loader)
@@ -131,7 +134,7 @@ def test_batch_ring_workers_need_no_mapping_from_the_main_process(tmp_path):
     # What a driver may do to the ranges it page-locks: keep them out of forked children.
     root = make_cache(tmp_path / "cache", "wds", counts={"train": 8}, segment_length=6)
     plain = CacheDataModule(str(root), batch_size=2, num_workers=2)
-    ringed = CacheDataModule(str(root), batch_size=2, num_workers=2, batch_ring=True)
+    ringed = RingCacheDataModule(str(root), batch_size=2, num_workers=2)
     loader = ringed.train_dataloader()
     libc = ctypes.CDLL(None, use_errno=True)
     for buffer in loader.ring.buffers:

@@ -9,10 +9,11 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from come_distill.training.datamodule import CacheDataModule
-from come_distill.training.cli import DistillCLI
+from come_distill.training.cli import DistillCLI, come_train
 from come_distill.training.module import DistillModule
 from synthetic_cache import make_cache
 
+RING_DATA = "come_distill.training.batch_ring.RingCacheDataModule"
 ARGS = [
     "--data.num_workers", "2", "--data.batch_size", "3", "--data.shuffle_buffer", "8",
     "--model.latent_dim", "16", "--model.num_pairs", "1024",
@@ -32,6 +33,14 @@ def cache(tmp_path_factory):
 def fit(cache, root, *extra):
     run = DistillCLI(DistillModule, CacheDataModule, args=["fit", "--data.cache_dir", str(cache), *ARGS,
                                                           "--trainer.default_root_dir", str(root), *extra])
+    return run.model.predictor.state_dict(), root
+
+
+def fit_through_the_ring(cache, root, *extra):
+    """`fit` with the opt-in ring DataModule, named as a user names it (`--data CLASS`)."""
+    run = come_train(["fit", "--data", RING_DATA, "--data.cache_dir", str(cache), *ARGS,
+                      "--trainer.default_root_dir", str(root), *extra])
+    assert type(run.datamodule).__name__ == "RingCacheDataModule"
     return run.model.predictor.state_dict(), root
 
 
@@ -68,12 +77,11 @@ def test_resumed_fit_ends_with_the_same_weights(cache, uninterrupted, tmp_path):
 
 def test_batch_ring_trains_to_the_same_weights_and_resumes(cache, uninterrupted, tmp_path):
     weights, root = uninterrupted
-    ringed, ring_root = fit(cache, tmp_path / "ring", "--trainer.max_steps", "12", "--data.batch_ring", "true")
+    ringed, ring_root = fit_through_the_ring(cache, tmp_path / "ring", "--trainer.max_steps", "12")
     assert losses(ring_root) == losses(root)
     for key in weights:
         torch.testing.assert_close(ringed[key], weights[key], rtol=0, atol=0)
     middle = glob.glob(str(ring_root / "lightning_logs" / "version_0" / "checkpoints" / "step6.ckpt"))[0]
-    resumed, _ = fit(cache, tmp_path / "resumed", "--trainer.max_steps", "12", "--data.batch_ring", "true",
-                     "--ckpt_path", middle)
+    resumed, _ = fit_through_the_ring(cache, tmp_path / "resumed", "--trainer.max_steps", "12", "--ckpt_path", middle)
     for key in weights:
         torch.testing.assert_close(resumed[key], weights[key], rtol=1e-5, atol=1e-6)

@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from come_distill.training.datamodule import batch_seed
+from come_distill.common.seeding import batch_seed
 from come_distill.training.losses import LOSSES, get_loss, sample_ordered_pairs
 from come_distill.training.module import DistillModule
 

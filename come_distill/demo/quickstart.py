@@ -10,12 +10,10 @@ from rich.console import Console
 from come_distill.cache.builder import BuildConfig
 from come_distill.cache.cli import build_with_progress, report
 from come_distill.common.configs import resolve_config
-from come_distill.training.datamodule import CacheDataModule
 from come_distill.evaluation.evaluate import evaluate_baselines
 from come_distill.evaluation.tables import format_table
 from come_distill.demo.synthetic import ENV_NAMES, generate_dataset
-from come_distill.training.cli import DistillCLI
-from come_distill.training.module import DistillModule
+from come_distill.training.fit import fit_then_test
 
 __all__ = ["main"]
 
@@ -49,20 +47,17 @@ def main(argv: list[str] | None = None) -> int:
                       batch_size=2, workers=2, shard_bytes=64 << 20)
     report(build_with_progress(cfg, console), cache, console)
 
-    console.rule(f"3/4 come-train fit --config {args.config}")
-    common = ["--config", str(args.config), "--data.cache_dir", str(cache), "--trainer.default_root_dir", str(args.out / "runs")]
-    fit = DistillCLI(DistillModule, CacheDataModule, args=["fit", *common])
-    best = fit.trainer.checkpoint_callback.best_model_path
+    console.rule(f"3/4 come-train fit --config {args.config}, then test its best checkpoint")
+    run = fit_then_test(["--config", str(args.config), "--data.cache_dir", str(cache),
+                         "--trainer.default_root_dir", str(args.out / "runs")])
 
     console.rule("4/4 test split: trained predictor vs baselines")
-    tested = DistillCLI(DistillModule, CacheDataModule, args=["test", *common, "--ckpt_path", best, "--trainer.logger", "false"])
-    rows = {"predictor (trained)": {k.removeprefix("test/"): float(v) for k, v in tested.trainer.callback_metrics.items()
-                                    if k.startswith("test/")}}
+    rows = {"predictor (trained)": run.metrics}
     rows.update(evaluate_baselines(cache, split="test", layer=LAYER))
     table = format_table(rows)
     (args.out / "results.md").write_text(table + "\n")
     console.print(table, soft_wrap=True)
-    console.print(f"best checkpoint: {best}\ntable written to {args.out / 'results.md'}")
+    console.print(f"best checkpoint: {run.best_checkpoint}\ntable written to {args.out / 'results.md'}")
     return 0
 
 

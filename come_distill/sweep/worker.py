@@ -9,11 +9,11 @@ from __future__ import annotations
 import json
 import os
 import sys
-import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from come_distill.training.cli import come_train
+from come_distill.training.fit import fit_then_test
 
 __all__ = ["FINGERPRINT_ENV", "RESULT", "main", "read_result", "train_and_test"]
 
@@ -29,28 +29,8 @@ def read_result(run_dir: Path) -> dict[str, Any] | None:
 
 
 def train_and_test(run_dir: Path, args: list[str]) -> dict[str, Any]:
-    """Fit, test the best checkpoint (the last one when no validation ran) and write result.json."""
-    start = time.perf_counter()
-    fit = come_train(["fit", *args])
-    callback = fit.trainer.checkpoint_callback
-    checkpoint = callback.best_model_path or callback.last_model_path
-    if not checkpoint:
-        raise RuntimeError("fit wrote no checkpoint")
-    fit_time = time.perf_counter() - start
-    tested = come_train(["test", *args, "--ckpt_path", checkpoint, "--trainer.logger", "false"])
-    metrics = {
-        k.removeprefix("test/"): float(v) for k, v in tested.trainer.callback_metrics.items() if k.startswith("test/")
-    }
-    result = {
-        "args": args,
-        "fingerprint": os.environ.get(FINGERPRINT_ENV),
-        "steps": fit.trainer.global_step,
-        "best_checkpoint": checkpoint,
-        "best_score": None if callback.best_model_score is None else float(callback.best_model_score),
-        "metrics": metrics,
-        "fit_time_s": fit_time,
-        "wall_time_s": time.perf_counter() - start,
-    }
+    """`fit_then_test(args)`, written to result.json with the args and the run's fingerprint."""
+    result = {"args": args, "fingerprint": os.environ.get(FINGERPRINT_ENV), **asdict(fit_then_test(args))}
     tmp = run_dir / (RESULT + ".tmp")
     tmp.write_text(json.dumps(result, indent=1))
     os.replace(tmp, run_dir / RESULT)

@@ -13,6 +13,11 @@ free: no lock is shared, so a worker stopped at any point leaves nothing locked.
 The slots are anonymous in-memory files that forked workers inherit and map themselves: a driver may
 keep page-locked ranges out of a fork (`MADV_DONTFORK`), so a worker never writes through the main
 process's mapping.
+
+Opt-in, and not yet measured on a GPU: `RingCacheDataModule` is `CacheDataModule` with its training
+batches through a ring, selected as a data class (`come-train fit --data
+come_distill.training.batch_ring.RingCacheDataModule --data.cache_dir ...`, or a config's
+`data.class_path`); it gives the same batches and weights as `CacheDataModule`.
 """
 
 from __future__ import annotations
@@ -25,12 +30,18 @@ import time
 import weakref
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
+from functools import partial
 from typing import Any
 
+import numpy as np
 import torch
-from torch.utils.data import get_worker_info
+from torch.utils.data import DataLoader, get_worker_info
 
-__all__ = ["BatchRing", "RingLoader"]
+from come_distill.cache.shards import LazyFeatures
+from come_distill.training.augment import BATCH_FIELDS, SegmentAugment, kept_frames
+from come_distill.training.datamodule import CacheDataModule
+
+__all__ = ["BatchRing", "RingCacheDataModule", "RingLoader", "collate_into"]
 
 _ALIGN = 4096
 _POLL_SECONDS = 0.001
@@ -180,3 +191,72 @@ class RingLoader:
                 shutdown()
             while held:
                 self._release(held.popleft())
+
+
+def collate_into(ring: BatchRing, items: list[dict[str, Any]], augment: SegmentAugment | None = None) -> dict[str, Any]:
+    """`augment.collate` into a free slot of `ring`: each segment's kept frames read or copied straight to their place.
+
+    Returns the ticket `RingLoader` turns back into the batch: the keys, the slot and the shapes in it.
+    """
+    keys, rows = kept_frames(items, augment)
+    first, shapes = items[0], {}
+    for name in BATCH_FIELDS:
+        if name in first:
+            value = first[name]
+            frames = value.shape[0] if rows[0] is None else len(rows[0])
+            dtype = torch.from_numpy(np.empty(0, value.dtype)).dtype if isinstance(value, LazyFeatures) else value.dtype
+            shapes[name] = ((len(items), frames, *value.shape[1:]), dtype)
+    slot, out = ring.acquire(shapes)
+    for i, (item, index) in enumerate(zip(items, rows, strict=True)):
+        for name in shapes:
+            value = item[name]
+            if isinstance(value, LazyFeatures):
+                value.read(index, out=out[name][i])
+            else:
+                out[name][i].copy_(value if index is None else value[index])
+    return {"key": keys, "__slot__": slot, "__shapes__": shapes}
+
+
+class RingCacheDataModule(CacheDataModule):
+    """`CacheDataModule` whose training batches go through a `BatchRing`: the same batches, no per-batch pinning copy.
+
+    The workers read the kept frames straight into reusable shared buffers, page-locked once on a GPU:
+    no fresh shared memory and no pinning copy per batch, for VGGT-1B-sized batches. Its slots take
+    about 4 batches of memory a worker, at the full segment length. Validation, test and predict are
+    `CacheDataModule`'s.
+    """
+
+    _ring_loader: RingLoader | None = None
+
+    def train_dataloader(self) -> RingLoader:
+        """The training loader over a `BatchRing` sized for the largest batch (the whole segment kept)."""
+        hp, cache = self.hparams, self.cache
+        tokens = hp.batch_size * cache.segment_length * math.prod(cache.grid)
+        scale = 2 if cache.feature_dtype == "int8" else 0  # float16 per-token scales
+        per_token = cache.feature_dim * np.dtype(cache.feature_dtype).itemsize + 4 + scale  # + float32 target
+        workers, hold, prefetch = hp.num_workers, 2, 2  # RingLoader's hold; the DataLoader's prefetch_factor
+        per_worker = (prefetch if workers else 0) + -(-hold // max(workers, 1)) + 1
+        if self._ring_loader is not None:  # reloaded: the previous ring's pages need not stay locked
+            self._ring_loader.ring.unregister()
+        ring = BatchRing(workers, per_worker, nbytes=tokens * per_token + 3 * 4096)
+        if self.trainer is not None and self.trainer.strategy.root_device.type == "cuda":
+            ring.register()
+        # Fresh workers each pass: they must not outlive it while its slots are handed out again. They are
+        # forked, which is how they get the slots.
+        loader = DataLoader(
+            self._stream("train", True), batch_size=hp.batch_size, num_workers=hp.num_workers,
+            collate_fn=partial(collate_into, ring, augment=self.augment),
+            multiprocessing_context="fork" if hp.num_workers else None,
+        )
+        self._ring_loader = RingLoader(loader, ring, hold)
+        return self._ring_loader
+
+    def on_after_batch_transfer(self, batch: dict[str, Any], dataloader_idx: int) -> dict[str, Any]:
+        """As `CacheDataModule`'s, and a ring slot's batch is marked copied, so the slot can come back."""
+        if self._ring_loader is not None:
+            self._ring_loader.mark_transferred(batch)
+        return super().on_after_batch_transfer(batch, dataloader_idx)
+
+    def teardown(self, stage: str) -> None:
+        if self._ring_loader is not None:
+            self._ring_loader.ring.unregister()

@@ -10,12 +10,13 @@ import lightning as L
 import torch
 from torch import Tensor
 
-from come_distill.training.datamodule import batch_seed
+from come_distill.common.seeding import batch_seed
 from come_distill.training.losses import LOSSES, get_loss
 from come_distill.evaluation.masks import MERGE_RATIOS, activate, merge_mask
 from come_distill.evaluation.metrics import MergeMaskIoU, SegmentSpearman
 from come_distill.predictor import ConfidencePredictor
-from come_distill.training.visualize import log_image, merge_mask_grid
+from come_distill.evaluation.pictures import merge_mask_grid
+from come_distill.training.visualize import log_image
 
 __all__ = ["DistillModule"]
 
@@ -92,7 +93,7 @@ class DistillModule(L.LightningModule):
         self._grid_batch: dict[str, Tensor] | None = None
 
     def _load_initial(self, path: str) -> None:
-        from come_distill.export.cli import load_predictor
+        from come_distill.predictor.io import load_predictor
 
         loaded, _ = load_predictor(path)
         own, theirs = self.predictor.state_dict(), loaded.state_dict()

@@ -21,8 +21,9 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from come_distill.backbones import Teacher, build
 from come_distill.cache.builder import BuildConfig, plan_segments, pool_per_patch, sample_key
 from come_distill.cache.format import CacheError
-from come_distill.cache.reader import Cache, SegmentStream, _buffered_shuffle, _rank_and_world, dequantize
-from come_distill.training.datamodule import SegmentAugment, collate
+from come_distill.cache.reader import Cache
+from come_distill.cache.stream import SegmentStream, buffered_shuffle, dequantize, rank_and_world
+from come_distill.training.augment import SegmentAugment, collate
 from come_distill.sources.images import SegmentFrames, to_unit_float
 from come_distill.sources.datasets import Segment
 
@@ -71,7 +72,7 @@ class SegmentImages(IterableDataset):
 
     def consumer(self) -> tuple[int, int]:
         """This reader's number and the number of readers (DDP ranks x DataLoader workers)."""
-        rank, world = self.rank_and_world or _rank_and_world()
+        rank, world = self.rank_and_world or rank_and_world()
         info = get_worker_info()
         worker, workers = (info.id, info.num_workers) if info else (0, 1)
         return rank * workers + worker, world * workers
@@ -84,7 +85,7 @@ class SegmentImages(IterableDataset):
         while True:
             if self.shuffle:
                 rng = random.Random(self.seed * 7919 + epoch * 31 + consumer)  # SegmentStream's seeding
-                yield from _buffered_shuffle(iter(mine), self.shuffle_buffer, rng)
+                yield from buffered_shuffle(iter(mine), self.shuffle_buffer, rng)
             else:
                 yield from mine
             if not self.repeat or not mine:
