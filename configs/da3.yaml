@@ -27,7 +27,6 @@ model:
   lr: 1.0e-3
   min_lr: 1.0e-6
   weight_decay: 0.01
-  max_steps: 2000
   group: [3, 3]
 data:
   cache_dir: cache/da3-l9

@@ -17,7 +17,6 @@ model:
   loss: ranking
   num_pairs: 8192
   lr: 1.0e-3
-  max_steps: 300
 data:
   class_path: come_distill.training.online.OnlineDataModule
   init_args:

@@ -16,7 +16,6 @@ model:
   loss: ranking
   num_pairs: 8192
   lr: 1.0e-3
-  max_steps: 300
 data:
   cache_dir: quickstart/cache
   target: depth

@@ -154,6 +154,7 @@ def test_a_truncated_or_text_checkpoint_is_a_message(trained, cache, tmp_path, c
     (["--model.min_lr", "1"], "0 <= model.min_lr <= model.lr"),
     (["--data.cache_dir", "/nonexistent/cache"], "cache directory /nonexistent/cache does not exist"),
     (["--model.loss", "bogus"], "unknown loss 'bogus'; registered losses"),
+    (["--trainer.max_steps", "-1"], "the learning-rate schedule runs over trainer.max_steps: set it to >= 1 (got -1)"),
     (["--model.lr", "1e30", "--model.min_lr", "0"], "lower model.lr or check the cache"),
     pytest.param(["--trainer.accelerator", "gpu"], "No supported gpu backend found",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="checks a machine without a GPU")),
@@ -164,6 +165,13 @@ def test_bad_values_and_a_missing_cache_are_messages(cache, tmp_path, capsys, fl
     assert come_train(args) == 2
     err = capsys.readouterr().err
     assert expected in err and "Traceback" not in err and "ZeroDivisionError" not in err
+
+
+def test_the_runs_length_is_set_once_in_the_trainer(cache, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        come_train(["fit", "--data.cache_dir", str(cache), *COMMON, "--trainer.max_steps", "2", "--model.max_steps",
+                    "5", "--trainer.logger", "false", "--trainer.default_root_dir", str(tmp_path)])
+    assert 'Linked "model.max_steps" must be given via "trainer.max_steps"' in capsys.readouterr().err
 
 
 def test_fit_ckpt_path_last_in_a_new_run_trains_from_scratch_with_a_warning(cache, tmp_path):
@@ -182,8 +190,8 @@ def test_the_command_prints_two_lines_and_exit_2_and_the_traceback_on_request(ca
     err = capsys.readouterr().err
     assert "Traceback" not in err and "LightningCLI's args parameter" not in err
     assert err.strip().splitlines()[-2:] == [  # after Lightning's "Seed set to 0"
-        "come-train: error: model.lr must be a positive number, 0 <= model.min_lr <= model.lr, model.warmup_steps >= 0"
-        " and model.max_steps >= 1; got lr=0.0, min_lr=1e-06, warmup_steps=0, max_steps=2000",
+        "come-train: error: model.lr must be a positive number, 0 <= model.min_lr <= model.lr and"
+        " model.warmup_steps >= 0; got lr=0.0, min_lr=1e-06, warmup_steps=0",
         "(come-train: run with --debug or COME_DEBUG=1 to see the traceback)",
     ]
     monkeypatch.setattr(sys, "argv", list(argv))

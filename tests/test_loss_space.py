@@ -55,7 +55,7 @@ def _draws(name: str) -> dict[str, torch.Generator]:
 def test_raw_space_is_the_loss_itself_and_activated_differs(name):
     raw, targets = _inputs(2)
     raw.requires_grad_(True)
-    direct = LOSSES[name](raw, targets, **_draws(name))
+    direct = LOSSES[name].fn(raw, targets, **_draws(name))
     torch.testing.assert_close(get_loss(name)(raw, targets, **_draws(name)), direct)
     torch.testing.assert_close(get_loss(name, space="raw")(raw, targets, **_draws(name)), direct)
     activated = get_loss(name, space="activated")(raw, targets, **_draws(name))
@@ -81,7 +81,7 @@ def test_module_trains_on_the_chosen_space():
         scores, loss = module._scores_and_loss(batch)
         draws = {"generator": torch.Generator().manual_seed(batch_seed(batch["key"], 0))} if name == "ranking" else {}
         options = {"num_pairs": 16} if name == "ranking" else {}
-        expected = LOSSES[name](scores.exp() + 1, batch["target"], **options, **draws)
+        expected = LOSSES[name].fn(scores.exp() + 1, batch["target"], **options, **draws)
         torch.testing.assert_close(loss, expected)
     with pytest.raises(KeyError, match="unknown loss space"):
         DistillModule(in_dim=8, latent_dim=8, loss_space="log")

@@ -10,7 +10,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import chisquare, spearmanr
 
+from come_distill.common.seeding import batch_seed
+from come_distill.training import losses
 from come_distill.training.losses import LOSSES, get_loss, mse_loss, ranking_loss, register_loss, sample_ordered_pairs
+from come_distill.training.module import DistillModule
 
 small_targets = st.lists(st.integers(0, 4), min_size=1, max_size=30).map(lambda v: torch.tensor([v], dtype=torch.float))
 
@@ -25,6 +28,37 @@ def test_registry():
         register_loss("mse")(mse_loss)
     loss = get_loss("ranking", num_pairs=64, generator=torch.Generator().manual_seed(0))
     assert loss(torch.randn(2, 10), torch.randn(2, 10)).shape == ()
+
+
+def test_registry_entries_say_what_each_loss_takes():
+    assert (LOSSES["ranking"].fn, LOSSES["ranking"].options, LOSSES["ranking"].draws) == (
+        ranking_loss, ("num_pairs",), True)
+    assert (LOSSES["mse"].fn, LOSSES["mse"].options, LOSSES["mse"].draws) == (mse_loss, (), False)
+
+
+def test_a_declared_option_or_draw_the_loss_does_not_take_fails_at_registration(monkeypatch):
+    monkeypatch.setattr(losses, "LOSSES", dict(LOSSES))
+    with pytest.raises(TypeError):
+        register_loss("mse_pairs", options=("num_pairs",))(mse_loss)
+    with pytest.raises(TypeError):
+        register_loss("mse_drawn", draws=True)(mse_loss)
+    assert "mse_pairs" not in losses.LOSSES and "mse_drawn" not in losses.LOSSES
+
+
+def test_the_module_passes_a_new_loss_what_its_entry_names(monkeypatch):
+    """No change to the module for a new loss: its options come from the hyper-parameters, a draw is seeded per batch."""
+    monkeypatch.setattr(losses, "LOSSES", dict(LOSSES))
+    seen = {}
+
+    @register_loss("probe", options=("num_pairs", "weight_decay"), draws=True)
+    def probe(scores, targets, num_pairs, weight_decay, generator):
+        seen.update(num_pairs=num_pairs, weight_decay=weight_decay, seed=generator.initial_seed())
+        return scores.mean()
+
+    module = DistillModule(in_dim=8, latent_dim=8, loss="probe", num_pairs=7, weight_decay=0.5)
+    batch = {"features": torch.randn(2, 1, 3, 3, 8), "target": torch.rand(2, 1, 3, 3), "key": ["a/0", "b/0"]}
+    module._scores_and_loss(batch)
+    assert seen == {"num_pairs": 7, "weight_decay": 0.5, "seed": batch_seed(batch["key"], 0)}
 
 
 @settings(max_examples=50, deadline=None)

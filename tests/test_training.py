@@ -18,13 +18,14 @@ from PIL import Image
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from come_distill.evaluation.baselines import random_scores
-from come_distill.cache.reader import Cache, SegmentStream
+from come_distill.cache.reader import Cache
+from come_distill.cache.stream import SegmentStream
 from come_distill.predictor.io import load_predictor
 from come_distill.export.cli import main as come_export
 from come_distill.evaluation.masks import MERGE_RATIOS, activate, merge_mask
 from come_distill.evaluation.metrics import MergeMaskIoU
 from come_distill.predictor import ConfidencePredictor
-from come_distill.training.visualize import LABEL_HEIGHT, LABEL_WIDTH, merge_mask_grid
+from come_distill.evaluation.pictures import LABEL_HEIGHT, LABEL_WIDTH, merge_mask_grid
 from come_distill.training.cli import DistillCLI
 from come_distill.training.module import DistillModule
 from come_distill.training.datamodule import CacheDataModule
@@ -264,6 +265,7 @@ def test_export_of_a_trained_checkpoint_round_trips(ranking_run, tmp_path):
         assert come_export([best, "--format", fmt, "--out", str(tmp_path / fmt)]) == 0
         predictor, info = load_predictor(tmp_path / fmt / produced)
         assert info["layer"] == 4 and info["loss"] == "ranking"
+        assert info["max_steps"] == 150  # trainer.max_steps, recorded through the link into model.max_steps
         with torch.no_grad():
             torch.testing.assert_close(predictor.eval()(features), expected[fmt], rtol=1e-5, atol=1e-6)
     config = json.loads((tmp_path / "come" / "config.json").read_text())

@@ -32,6 +32,8 @@ MISMATCH_FLAG = "allow_cache_mismatch"
 class DistillCLI(LightningCLI):
     """LightningCLI with what the features are linked from the cache into the model's hyper-parameters.
 
+    The run's length is set once, `trainer.max_steps`, and linked into `model.max_steps` for the checkpoint.
+
     `--ckpt_path last` and `best` are found in the run's checkpoint folders (under `default_root_dir`)
     in any process; a resumed fit keeps writing into the checkpoint folder it resumes from, so its
     ModelCheckpoint keeps the run's best. A checkpoint from another cache (backbone, layer, target, image
@@ -48,6 +50,7 @@ class DistillCLI(LightningCLI):
             ("backbone", "backbone"),
         ):
             parser.link_arguments(f"data.{source}", f"model.{target}", apply_on="instantiate")
+        parser.link_arguments("trainer.max_steps", "model.max_steps", apply_on="parse")
         if self.subclass_mode_data:  # a config's plain `data:` keys are CacheDataModule's, as without a class
             parser.set_defaults({"data": {"class_path": f"{CacheDataModule.__module__}.CacheDataModule"}})
         parser.add_lightning_class_args(ModelCheckpoint, "checkpoint")

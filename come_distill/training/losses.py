@@ -3,7 +3,8 @@
 Every loss takes ``scores`` and ``targets`` of the same shape, ``[B, S, h, w]`` or ``[B, N]``:
 one row per segment, all of its patches compared with each other. ``get_loss(..., space=...)`` picks the
 score space the loss sees: the predictor's raw scores, or the activated ``expp1`` scores that the
-merge-mask rule and the reference Co-Me training use (:data:`SCORE_SPACES`).
+merge-mask rule and the reference Co-Me training use (:data:`SCORE_SPACES`). Each entry of :data:`LOSSES` says what
+the module passes its loss (:class:`LossEntry`), so a new loss needs no change to the module.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import functools
 import inspect
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -19,7 +21,21 @@ from torch import Tensor
 from come_distill.evaluation.masks import activate
 
 Loss = Callable[..., Tensor]
-LOSSES: dict[str, Loss] = {}
+
+
+@dataclass(frozen=True)
+class LossEntry:
+    """A registered loss and what it needs, so that the module binds any loss the same way."""
+
+    fn: Loss
+    options: tuple[str, ...] = ()
+    """The `DistillModule` hyper-parameters (``model.<name>``) passed to ``fn`` as keyword options."""
+    draws: bool = False
+    """Whether ``fn`` samples (pairs): each call then takes a ``generator``, which the module seeds per batch."""
+
+
+LOSSES: dict[str, LossEntry] = {}
+
 
 def _raw(scores: Tensor) -> Tensor:
     """The raw space: scores as the predictor outputs them (a named function, so a bound loss pickles)."""
@@ -30,16 +46,27 @@ SCORE_SPACES: dict[str, Callable[[Tensor], Tensor]] = {"raw": _raw, "activated":
 """What a loss is computed on: ``raw`` predictor outputs, or ``activated`` = expp1(raw) (``masks.activate``)."""
 
 
-def register_loss(name: str) -> Callable[[Loss], Loss]:
-    """Decorator adding a loss ``fn(scores, targets, **options)`` to :data:`LOSSES` under ``name``."""
+def register_loss(name: str, options: tuple[str, ...] = (), draws: bool = False) -> Callable[[Loss], Loss]:
+    """Decorator adding a loss ``fn(scores, targets, **options)`` to :data:`LOSSES` under ``name``, with what it needs.
+
+    ``options`` name the module's hyper-parameters it takes; ``draws``: it samples, so it takes a ``generator``.
+    """
 
     def add(fn: Loss) -> Loss:
         if name in LOSSES:
             raise ValueError(f"loss {name!r} is already registered")
-        LOSSES[name] = fn
+        _check_call(fn, draws, dict.fromkeys(options))  # what it declares, it takes
+        LOSSES[name] = LossEntry(fn, tuple(options), draws)
         return fn
 
     return add
+
+
+def loss_entry(name: str) -> LossEntry:
+    """The registered loss ``name``; an unknown name fails with the registered ones."""
+    if name not in LOSSES:
+        raise KeyError(f"unknown loss {name!r}; registered losses: {sorted(LOSSES)}")
+    return LOSSES[name]
 
 
 def get_loss(name: str, space: str = "raw", **options) -> Callable[..., Tensor]:
@@ -48,13 +75,16 @@ def get_loss(name: str, space: str = "raw", **options) -> Callable[..., Tensor]:
     The returned ``fn(scores, targets, **more)`` maps the raw ``scores`` into ``space`` first, so
     every loss works in either space and pair sampling (which reads only the targets) is the same in both.
     """
-    if name not in LOSSES:
-        raise KeyError(f"unknown loss {name!r}; registered losses: {sorted(LOSSES)}")
+    entry = loss_entry(name)
     if space not in SCORE_SPACES:
         raise KeyError(f"unknown loss space {space!r}; choose one of {sorted(SCORE_SPACES)}")
-    fn = LOSSES[name]
-    inspect.signature(fn).bind(None, None, **options)  # a misspelt option fails now, not mid-training
-    return functools.partial(_in_space, fn, SCORE_SPACES[space], **options)
+    _check_call(entry.fn, entry.draws, options)  # a misspelt option fails now, not mid-training
+    return functools.partial(_in_space, entry.fn, SCORE_SPACES[space], **options)
+
+
+def _check_call(fn: Loss, draws: bool, options: dict[str, object]) -> None:
+    """Raise TypeError unless ``fn(scores, targets, **options)`` binds, with a ``generator`` where it draws."""
+    inspect.signature(fn).bind(None, None, **({"generator": None} if draws else {}) | options)
 
 
 def _in_space(fn: Loss, to_space: Callable[[Tensor], Tensor], scores: Tensor, targets: Tensor, **options) -> Tensor:
@@ -93,7 +123,7 @@ def sample_ordered_pairs(
     return order.gather(1, r), order.gather(1, s), total[:, 0] > 0
 
 
-@register_loss("ranking")
+@register_loss("ranking", options=("num_pairs",), draws=True)
 def ranking_loss(
     scores: Tensor, targets: Tensor, num_pairs: int = 32768, generator: torch.Generator | None = None
 ) -> Tensor:

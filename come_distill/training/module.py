@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 import math
 from typing import Any
 
@@ -11,10 +10,11 @@ import torch
 from torch import Tensor
 
 from come_distill.common.seeding import batch_seed
-from come_distill.training.losses import LOSSES, get_loss
+from come_distill.training.losses import get_loss, loss_entry
 from come_distill.evaluation.masks import MERGE_RATIOS, activate, merge_mask
-from come_distill.evaluation.metrics import MergeMaskIoU, SegmentSpearman
+from come_distill.evaluation.metrics import ScorerMetrics
 from come_distill.predictor import ConfidencePredictor
+from come_distill.predictor.io import load_predictor
 from come_distill.evaluation.pictures import merge_mask_grid
 from come_distill.training.visualize import log_image
 
@@ -27,16 +27,19 @@ class DistillModule(L.LightningModule):
     Args:
         in_dim: feature dimension of the cached layer (linked from the data module by `come-train`).
         latent_dim, mlp_ratio, num_heads, kernel_size, num_registers: the predictor (DESIGN.md).
-        loss: registered loss name (`ranking` or `mse`); num_pairs: ranking pairs K per segment.
+        loss: registered loss name (`ranking` or `mse`), given the hyper-parameters its registry entry names;
+            num_pairs: ranking pairs K per segment.
         loss_space: what the loss sees, `raw` scores or `activated` expp1 scores as the reference trains
             (`losses.SCORE_SPACES`); the pairs are the same in both.
         lr, weight_decay: AdamW; the learning rate follows a cosine schedule from lr to min_lr over the
-            run's max_steps (the reference: CosineAnnealingLR, T_max 2000, eta_min 1e-6).
+            trainer's max_steps (the reference: CosineAnnealingLR, T_max 2000, eta_min 1e-6).
         warmup_steps: linear warm-up before the cosine decay (0 as the reference).
         merge_ratios, group: evaluation knobs of the merge-mask IoU (no retraining needed to change).
         init_from: start from a trained predictor (Co-Me checkpoint dir/.pth, .safetensors or .ckpt).
         layer, target, image_size, segment_length, backbone: what the features are (linked from the
             data module); stored in the checkpoint so an export knows where the predictor attaches.
+        max_steps: the run's length, linked from `trainer.max_steps` by `come-train` (set it there; -1 as the
+            trainer's "no limit"); stored in the checkpoint for the export; the schedule reads the trainer's.
         log_images: frames shown in the validation image grid (0 disables it).
     """
 
@@ -54,7 +57,7 @@ class DistillModule(L.LightningModule):
         lr: float = 1e-3,
         weight_decay: float = 0.01,
         min_lr: float = 1e-6,
-        max_steps: int = 2000,
+        max_steps: int = -1,
         warmup_steps: int = 0,
         merge_ratios: tuple[float, ...] = MERGE_RATIOS,
         group: tuple[int, int] = (3, 3),
@@ -67,34 +70,26 @@ class DistillModule(L.LightningModule):
         log_images: int = 4,
     ) -> None:
         super().__init__()
-        if not (math.isfinite(lr) and lr > 0 and 0 <= min_lr <= lr and warmup_steps >= 0 and max_steps >= 1):
+        if not (math.isfinite(lr) and lr > 0 and 0 <= min_lr <= lr and warmup_steps >= 0):
             raise ValueError(
-                f"model.lr must be a positive number, 0 <= model.min_lr <= model.lr, model.warmup_steps >= 0 and "
-                f"model.max_steps >= 1; got lr={lr}, min_lr={min_lr}, warmup_steps={warmup_steps}, "
-                f"max_steps={max_steps}"
+                f"model.lr must be a positive number, 0 <= model.min_lr <= model.lr and model.warmup_steps >= 0; "
+                f"got lr={lr}, min_lr={min_lr}, warmup_steps={warmup_steps}"
             )
         self.save_hyperparameters()
         self.predictor = ConfidencePredictor(in_dim, latent_dim, mlp_ratio, num_heads, kernel_size, num_registers)
         if init_from:
             self._load_initial(init_from)
-        loss_options = {"num_pairs": num_pairs} if loss == "ranking" else {}
-        self.loss_fn = get_loss(loss, space=loss_space, **loss_options)
-        self._loss_draws = "generator" in inspect.signature(LOSSES[loss]).parameters
+        entry = loss_entry(loss)
+        self.loss_fn = get_loss(loss, space=loss_space, **{name: self.hparams[name] for name in entry.options})
+        self._loss_draws = entry.draws
         self.merge_ratios = tuple(float(p) for p in merge_ratios)
         self.group = tuple(group)
         self.metrics = torch.nn.ModuleDict(
-            {
-                stage: torch.nn.ModuleDict(
-                    {"iou": MergeMaskIoU(self.merge_ratios, self.group), "spearman": SegmentSpearman()}
-                )
-                for stage in ("val", "test")
-            }
+            {stage: ScorerMetrics(self.merge_ratios, self.group, prefix=f"{stage}/") for stage in ("val", "test")}
         )
         self._grid_batch: dict[str, Tensor] | None = None
 
     def _load_initial(self, path: str) -> None:
-        from come_distill.predictor.io import load_predictor
-
         loaded, _ = load_predictor(path)
         own, theirs = self.predictor.state_dict(), loaded.state_dict()
         mismatched = [k for k in own if k not in theirs or own[k].shape != theirs[k].shape]
@@ -133,20 +128,15 @@ class DistillModule(L.LightningModule):
     def _evaluate(self, stage: str, batch: dict[str, Any], batch_idx: int) -> None:
         scores, loss = self._scores_and_loss(batch)
         self.log(f"{stage}/loss", loss, batch_size=len(batch["key"]), sync_dist=True)
-        metrics, activated = self.metrics[stage], activate(scores.detach())  # the mask rule ranks activated scores
-        metrics["iou"].update(activated, batch["target"].float())
-        metrics["spearman"].update(activated, batch["target"].float())
+        activated = activate(scores.detach())  # the mask rule ranks activated scores
+        self.metrics[stage].update(activated, batch["target"].float())
         if stage == "val" and batch_idx == 0 and "thumb" in batch:
             self._grid_batch = {"thumb": batch["thumb"][0], "scores": activated[0], "target": batch["target"][0]}
 
-    def _log_metrics(self, stage: str) -> dict[str, float]:
+    def _log_metrics(self, stage: str) -> None:
         metrics = self.metrics[stage]
-        values = {f"{stage}/{k}": v for k, v in metrics["iou"].compute().items()}
-        values[f"{stage}/spearman"] = metrics["spearman"].compute()
-        self.log_dict(values)
-        for metric in metrics.values():
-            metric.reset()
-        return {k: float(v) for k, v in values.items()}
+        self.log_dict(metrics.compute())
+        metrics.reset()
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         self._evaluate("val", batch, batch_idx)
@@ -179,11 +169,11 @@ class DistillModule(L.LightningModule):
             log_image(logger, "val/merge_masks@0.5", image, self.global_step)
 
     def configure_optimizers(self) -> dict[str, Any]:
-        """AdamW with linear warm-up and cosine decay to min_lr over the run's max_steps."""
-        hp = self.hparams
+        """AdamW with linear warm-up and cosine decay to min_lr over the trainer's max_steps."""
+        hp, total = self.hparams, self.trainer.max_steps
+        if total < 1:
+            raise ValueError(f"the learning-rate schedule runs over trainer.max_steps: set it to >= 1 (got {total})")
         optimizer = torch.optim.AdamW(self.predictor.parameters(), lr=hp.lr, weight_decay=hp.weight_decay)
-        trainer_steps = self.trainer.max_steps if self.trainer is not None else -1
-        total = trainer_steps if trainer_steps and trainer_steps > 0 else hp.max_steps
         warmup, floor = hp.warmup_steps, hp.min_lr / hp.lr
 
         def factor(step: int) -> float:
