@@ -1,1 +1,1 @@
-"""The cache builder: a frozen teacher over image segments, once, into `come-cache/1` shards."""
+"""The feature cache: its `come-cache/1` format, the builder and writer, and the readers and stream training uses."""

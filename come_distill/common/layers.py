@@ -1,4 +1,4 @@
-"""Transformer building blocks shared by the teacher backbones (DINOv2, VGGT, Pi3, ...).
+"""Transformer building blocks shared by the teacher backbones (DINOv2, VGGT, Pi3, ...) and the predictor.
 
 Parameter names follow the DINOv2 / VGGT convention (``attn.qkv.weight``, ``ls1.gamma``,
 ``mlp.fc1.weight``, ...) so that released checkpoints load without renaming.

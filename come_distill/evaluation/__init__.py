@@ -1,1 +1,2 @@
-"""Evaluation: the merge-mask rule, its metrics, the training-free baselines, intervals and `come-masks`."""
+"""Evaluation: the merge-mask rule, its metrics, the scorers (baselines and a trained predictor), intervals, tables,
+figures and pictures, and `come-masks`."""

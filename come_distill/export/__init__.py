@@ -1,4 +1,4 @@
-"""come-export: a trained predictor to the reference Co-Me format, safetensors, the Hub, TorchScript or ONNX.
+"""Export: `come-export` (cli.py) and the deployable TorchScript / ONNX files (deploy.py).
 
 `load_predictor` and `save_safetensors` live in `come_distill.predictor.io`; they are named here too because
 this was their documented path before.

@@ -1,5 +1,5 @@
 """come-export: a trained predictor to the reference Co-Me format, safetensors, a Hugging Face Hub folder,
-TorchScript or ONNX (any format `come_distill.predictor.io.load_predictor` reads as input)."""
+TorchScript or ONNX; the input is any checkpoint `come_distill.predictor.io.load_predictor` reads."""
 
 from __future__ import annotations
 

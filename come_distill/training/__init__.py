@@ -1,1 +1,1 @@
-"""Training: the LightningModule, the prediction writer and the `come-train` command."""
+"""Training: the DataModules (cached or online), augmentation, losses, the LightningModule and `come-train`."""
