@@ -70,7 +70,7 @@ class Setting:
         args = ["fit", "--trainer.accelerator", "gpu" if self.device.type == "cuda" else "cpu",
                 "--trainer.devices", "1", "--trainer.max_steps", str(self.steps), "--trainer.val_check_interval",
                 str(self.steps), "--trainer.default_root_dir", str(self.work / f"run{self.runs}"),
-                "--model.max_steps", str(self.steps), "--model.latent_dim", "64", "--model.num_pairs", "4096",
+                "--model.latent_dim", "64", "--model.num_pairs", "4096",
                 *QUIET, *data, "--data.batch_size", str(self.batch), "--data.num_workers", "0"]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

@@ -95,7 +95,7 @@ def train(tmp_path: Path, name: str, data: list[str]) -> tuple[dict[str, torch.T
             "--trainer.limit_val_batches", "1", "--trainer.enable_progress_bar", "false",
             "--trainer.default_root_dir", str(root), "--trainer.logger", "lightning.pytorch.loggers.CSVLogger",
             "--trainer.logger.save_dir", str(root), "--model.latent_dim", "16", "--model.num_pairs", "256",
-            "--model.max_steps", str(STEPS), "--model.log_images", "0", *data]
+            "--model.log_images", "0", *data]
     cli = come_train(args)
     rows = list(csv.DictReader(open(next(root.rglob("metrics.csv")))))
     losses = [float(r["train/loss"]) for r in rows if r.get("train/loss")]
