@@ -5,7 +5,7 @@
 
 Runs tests/test_cuda.py and tests/test_merging_cuda.py (in a subprocess, counted from pytest's JUnit
 report), then at the default sizes with VGGT-1B's configuration and random weights: figure 1 (come-cache
-end to end / bare teacher), figure 3 from wds shards without and with `data.batch_ring`, and figure 7
+end to end / bare teacher), figure 3 from wds shards without and with the batch ring (`RingCacheDataModule`), and figure 7
 (merged runtime). Planned to take under 8 minutes on one H100; the table is rewritten after every part,
 so a run cut short keeps what finished. `--only` picks parts.
 """

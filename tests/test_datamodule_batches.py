@@ -146,6 +146,13 @@ def test_batch_ring_workers_need_no_mapping_from_the_main_process(tmp_path):
     got.close()
 
 
+def test_a_run_config_saved_with_the_old_batch_ring_flag_still_parses_and_true_names_the_new_class(tmp_path):
+    root = make_cache(tmp_path / "cache", "wds", counts={"train": 2}, segment_length=6)
+    assert "batch_ring" not in CacheDataModule(str(root), batch_ring=False).hparams
+    with pytest.raises(ValueError, match="--data come_distill.training.batch_ring.RingCacheDataModule"):
+        CacheDataModule(str(root), batch_ring=True)
+
+
 def test_a_batch_ring_is_not_pickled():
     with pytest.raises(TypeError, match="forked DataLoader workers only"):
         pickle.dumps(BatchRing(workers=1, per_worker=1, nbytes=4096))

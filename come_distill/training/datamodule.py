@@ -34,6 +34,8 @@ class CacheDataModule(L.LightningDataModule):
         predict_split: the split `predict` runs on.
         train_fraction: train on this fraction of the training trajectories (whole ones, drawn with
             `seed`; see `Cache.trajectory_subset`), for data-scaling ablations; validation is untouched.
+        batch_ring: accepted only so that run configs saved before the ring moved out still parse (their
+            `batch_ring: false`); true is refused with where the ring is now.
     """
 
     def __init__(
@@ -52,14 +54,20 @@ class CacheDataModule(L.LightningDataModule):
         skip_corrupt: bool = False,
         predict_split: str = "test",
         train_fraction: float = 1.0,
+        batch_ring: bool = False,
     ) -> None:
         super().__init__()
+        if batch_ring:
+            raise ValueError(
+                "data.batch_ring is no longer a CacheDataModule argument; select the ring's DataModule instead: "
+                "--data come_distill.training.batch_ring.RingCacheDataModule"
+            )
         if batch_size < 1:
             raise ValueError(f"data.batch_size must be at least 1, got {batch_size}")
         if min_frames < 1:
             raise ValueError(f"data.min_frames must be at least 1, got {min_frames}")
         # The resolved layer is logged with the model's hyper-parameters (linked by come-train).
-        self.save_hyperparameters(ignore=["layer"])
+        self.save_hyperparameters(ignore=["layer", "batch_ring"])
         self.cache = Cache(cache_dir)
         self.layer = self.cache.check_layer(layer)
         self.target = self.cache.check_target(target)
