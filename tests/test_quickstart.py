@@ -22,3 +22,12 @@ def test_missing_config_stops_before_any_work(tmp_path, monkeypatch, capsys):
     assert info.value.code == 2
     assert "config nowhere/tiny.yaml is neither a file nor a shipped config" in capsys.readouterr().err
     assert not (tmp_path / "qs").exists()
+
+
+def test_an_error_it_expects_is_two_lines_and_exit_2(tmp_path, capsys):
+    out = tmp_path / "qs"
+    out.write_text("a file where the working folder should go")
+    assert main(["--out", str(out)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("come-quickstart: error: ") and str(out) in err[0]
+    assert err[1] == "(come-quickstart: run with --debug or COME_DEBUG=1 to see the traceback)"

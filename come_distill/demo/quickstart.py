@@ -8,8 +8,9 @@ from pathlib import Path
 from rich.console import Console
 
 from come_distill.cache.builder import BuildConfig
-from come_distill.cache.cli import build_with_progress, report
+from come_distill.cache.progress import build_with_progress, report
 from come_distill.common.configs import resolve_config
+from come_distill.common.errors import DEBUG_FLAG, run_command
 from come_distill.evaluation.evaluate import evaluate_baselines
 from come_distill.evaluation.tables import format_table
 from come_distill.demo.synthetic import ENV_NAMES, generate_dataset
@@ -21,7 +22,7 @@ LAYER = 4  # of the tiny preset's 6 encoder blocks: a middle layer, as 15 of 24 
 DEFAULT_CONFIG = "tiny"  # the shipped configs/tiny.yaml, found in a wheel as in the checkout
 
 
-def main(argv: list[str] | None = None) -> int:
+def _main(argv: list[str]) -> int:
     """Run the whole pipeline on the embedded default; every stage resumes if run again."""
     p = argparse.ArgumentParser(prog="come-quickstart", description=__doc__)
     p.add_argument("--out", type=Path, default=Path("quickstart"), help="working directory (default quickstart/)")
@@ -30,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--envs", type=int, default=4, help="generated environments")
     p.add_argument("--trajectories", type=int, default=3, help="trajectories per environment")
     p.add_argument("--frames", type=int, default=32, help="frames per trajectory")
+    p.add_argument(DEBUG_FLAG, action="store_true", help="show the traceback of an error")
     args = p.parse_args(argv)
     try:
         args.config = resolve_config(args.config)
@@ -59,6 +61,11 @@ def main(argv: list[str] | None = None) -> int:
     console.print(table, soft_wrap=True)
     console.print(f"best checkpoint: {run.best_checkpoint}\ntable written to {args.out / 'results.md'}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; an error it expects (bad input, no checkpoint) is two lines on stderr and exit 2."""
+    return run_command("come-quickstart", _main, argv)
 
 
 if __name__ == "__main__":
