@@ -16,7 +16,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -27,10 +26,11 @@ import torch  # noqa: E402
 
 from come_distill.accelerate.scorers import TINY_PREDICTOR  # noqa: E402
 from come_distill.cache.builder import BuildConfig, build_cache  # noqa: E402
-from come_distill.predictor.io import load_predictor, save_safetensors  # noqa: E402
+from come_distill.common.hashing import file_sha256  # noqa: E402
 from come_distill.demo.quickstart import DEFAULT_CONFIG, LAYER  # noqa: E402
 from come_distill.demo.synthetic import generate_dataset  # noqa: E402
-from come_distill.training.cli import come_train  # noqa: E402
+from come_distill.predictor.io import load_predictor, save_safetensors  # noqa: E402
+from come_distill.training.fit import fit_then_test  # noqa: E402
 
 _REPO = Path(__file__).resolve().parents[1]
 #: Rendered frames (H, W): 640x480 seen at 224 rows, as the teacher was trained.
@@ -57,15 +57,14 @@ def main(argv: list[str] | None = None) -> int:
                          size=RENDER_SIZE, difficulties=("Easy", "Hard"), seed=args.seed)
     build_cache(BuildConfig(data=data, out=cache, model="vggt-tiny-synthetic", layers=(LAYER,), segment_length=8,
                             batch_size=2, workers=1, shard_bytes=64 << 20))
-    common = ["--config", str(args.config), "--data.cache_dir", str(cache), "--trainer.default_root_dir", str(runs)]
-    fit = come_train(["fit", *common])
-    best = fit.trainer.checkpoint_callback.best_model_path
-    tested = come_train(["test", *common, "--ckpt_path", best, "--trainer.logger", "false"])
-    metrics = {k: round(float(v), 4) for k, v in tested.trainer.callback_metrics.items() if k.startswith("test/")}
+    run = fit_then_test(["--config", str(args.config), "--data.cache_dir", str(cache),
+                         "--trainer.default_root_dir", str(runs)])
+    best = run.best_checkpoint
+    metrics = {f"test/{k}": round(v, 4) for k, v in run.metrics.items()}
     model, info = load_predictor(best)
     save_safetensors(model, args.out, info)
     record = {
-        "file": str(args.out), "sha256": hashlib.sha256(args.out.read_bytes()).hexdigest(),
+        "file": str(args.out), "sha256": file_sha256(args.out),
         "best_checkpoint": best,
         "best_step": int(torch.load(best, map_location="cpu", weights_only=True)["global_step"]),
         "envs": envs, "seed": args.seed, "frames": args.frames, "trajectories": args.trajectories,

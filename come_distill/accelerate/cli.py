@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import hashlib
 import io
 import json
 import sys
@@ -22,17 +21,19 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from come_distill.cache.options import count as _count, image_size as _image_size
-from come_distill.common.errors import DEBUG_FLAG, run_command
-from come_distill.evaluation.masks import MERGE_RATIOS
-from come_distill.evaluation.plots import save_figure
-from come_distill.merging import MODES
 from come_distill.accelerate.data import SPLIT_CHOICES
 from come_distill.accelerate.depth import DEFAULT_MAX_DEPTH
 from come_distill.accelerate.figures import error_vs_speedup, frames_figure
 from come_distill.accelerate.report import aggregate, write_atomic, write_results_csv, write_summary
 from come_distill.accelerate.run import AccelerateConfig, RunResult, Setup, prepare, run
 from come_distill.accelerate.scorers import available
+from come_distill.cache.options import count as _count
+from come_distill.cache.options import image_size as _image_size
+from come_distill.common.errors import DEBUG_FLAG, run_command
+from come_distill.common.hashing import file_sha256
+from come_distill.evaluation.masks import MERGE_RATIOS
+from come_distill.evaluation.plots import save_figure
+from come_distill.merging import MODES
 
 __all__ = ["main", "write_outputs"]
 
@@ -104,7 +105,7 @@ def _meta(cfg: AccelerateConfig, setup: Setup, result: RunResult) -> dict[str, A
     """What ran, for summary.md and run.json."""
     predictor = None
     if cfg.predictor is not None and Path(cfg.predictor).is_file():
-        predictor = f"{cfg.predictor} (sha256 {hashlib.sha256(Path(cfg.predictor).read_bytes()).hexdigest()[:16]})"
+        predictor = f"{cfg.predictor} (sha256 {file_sha256(cfg.predictor)[:16]})"
     measured = len({m["segment"] for m in result.measurements})
     return {
         "model": setup.teacher.name, "layer": setup.layer, "predictor": predictor or cfg.predictor,
