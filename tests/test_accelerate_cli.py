@@ -11,10 +11,9 @@ import pytest
 from come_distill.accelerate import cli
 from come_distill.accelerate.report import ERROR_KEYS, read_results_csv
 from come_distill.accelerate.scorers import TINY_PREDICTOR as PREDICTOR
-from come_distill.predictor.io import save_safetensors
-from come_distill.predictor import ConfidencePredictor
 from come_distill.demo.synthetic import generate_dataset
-
+from come_distill.predictor import ConfidencePredictor
+from come_distill.predictor.io import save_safetensors
 
 
 @pytest.fixture(scope="module")

@@ -14,9 +14,9 @@ from come_distill.accelerate.depth import depth_errors, pixel_mask
 from come_distill.accelerate.report import aggregate, mean_ci
 from come_distill.accelerate.theory import block_flops
 from come_distill.common.layers import Block
-from come_distill.sources.images import preprocess
-from come_distill.evaluation.statistics import t_975
 from come_distill.demo.synthetic import SKY_DEPTH
+from come_distill.evaluation.statistics import t_975
+from come_distill.sources.images import preprocess
 
 
 def test_depth_errors_by_hand() -> None:

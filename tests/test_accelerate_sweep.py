@@ -12,14 +12,13 @@ import torch
 
 from come_distill.accelerate.scorers import TINY_PREDICTOR as PREDICTOR
 from come_distill.cache.builder import BuildConfig, build_cache
-from come_distill.predictor.io import save_safetensors
+from come_distill.demo.synthetic import generate_dataset
 from come_distill.predictor import ConfidencePredictor
+from come_distill.predictor.io import save_safetensors
 from come_distill.sweep import cli, downstream
 from come_distill.sweep.grid import Run
 from come_distill.sweep.runner import LOG, Outcome
 from come_distill.sweep.scoring import evaluate_checkpoint
-from come_distill.demo.synthetic import generate_dataset
-
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,8 @@ import torch
 from come_distill.backbones import build
 from come_distill.backbones.checkpoint import CheckpointError, resolve_checkpoint
 from come_distill.export.cli import main
-from come_distill.predictor.io import INFO_KEYS, load_predictor
 from come_distill.predictor import ConfidencePredictor
+from come_distill.predictor.io import INFO_KEYS, load_predictor
 
 ROOT = Path(__file__).resolve().parents[1]
 SHA = "ab" * 32

@@ -8,9 +8,10 @@ import json
 import numpy as np
 import pytest
 from PIL import Image
-from synthetic_cache import make_cache
 
 from come_distill.training.cli import come_train
+
+from synthetic_cache import make_cache
 
 COMMON = [
     "--data.num_workers", "0", "--data.batch_size", "4", "--model.latent_dim", "8", "--model.num_pairs", "256",

@@ -9,16 +9,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from reference import reference_file, reference_state_dict, relative_error
 from safetensors.torch import save_file
-from synthetic_cache import make_cache
 
 from come_distill.backbones import DA3, CheckpointError, GenericTeacher, Teacher, build
 from come_distill.backbones.da3 import DA3_CHECKPOINT, UNBUILT_PREFIXES, DA3Config
-from come_distill.training.datamodule import CacheDataModule
 from come_distill.predictor import ConfidencePredictor
 from come_distill.training.cli import DistillCLI
+from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.module import DistillModule
+
+from reference import reference_file, reference_state_dict, relative_error
+from synthetic_cache import make_cache
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "da3.yaml"
 
@@ -292,6 +293,7 @@ def test_cache_and_a_short_training_on_da3_tiny(tmp_path) -> None:
     from come_distill.cache.reader import Cache
     from come_distill.cache.shards import read_shard
     from come_distill.sources.images import SegmentFrames, to_unit_float
+
     from reference import patch_means
     from synthetic_cache import small_tartanair
 

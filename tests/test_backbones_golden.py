@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from reference import reference_file, reference_state_dict, relative_error
 
 from come_distill.backbones.vggt import HEADS, VGGT, VGGTConfig
+
+from reference import reference_file, reference_state_dict, relative_error
 
 TOLERANCE = 1e-4
 

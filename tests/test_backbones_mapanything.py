@@ -10,9 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from reference import patch_means, reference_file, reference_tensor, relative_error
 from safetensors.torch import save_file
-from synthetic_cache import make_cache, small_tartanair
 
 from come_distill.backbones import CheckpointError, MapAnything, MapAnythingConfig, build
 from come_distill.backbones.mapanything import MAPANYTHING_CHECKPOINT, MAPANYTHING_TINY, canonical_name
@@ -20,11 +18,14 @@ from come_distill.cache.builder import BuildConfig, build_cache, plan_segments
 from come_distill.cache.format import read_manifest
 from come_distill.cache.reader import Cache
 from come_distill.cache.shards import read_shard
-from come_distill.training.datamodule import CacheDataModule
-from come_distill.sources.images import SegmentFrames, to_unit_float
 from come_distill.predictor import ConfidencePredictor
+from come_distill.sources.images import SegmentFrames, to_unit_float
 from come_distill.training.cli import DistillCLI
+from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.module import DistillModule
+
+from reference import patch_means, reference_file, reference_tensor, relative_error
+from synthetic_cache import make_cache, small_tartanair
 
 TOLERANCE = 1e-4
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "mapanything.yaml"

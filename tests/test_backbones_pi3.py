@@ -8,11 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from reference import reference_file, reference_state_dict, relative_error
 from safetensors.torch import save_file
 
 from come_distill.backbones import CheckpointError, GenericTeacher, Pi3, Pi3Config, Teacher, build
 from come_distill.backbones.pi3 import PI3_CHECKPOINT, UNBUILT_PREFIXES
+
+from reference import reference_file, reference_state_dict, relative_error
 
 TOLERANCE = 1e-4
 B, S, H, W = 1, 3, 112, 140  # an 8 x 10 patch grid

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import torch
@@ -14,8 +13,9 @@ from come_distill.cache.format import read_manifest
 from come_distill.cache.reader import Cache
 from come_distill.cache.shards import read_shard
 from come_distill.cache.writer import CacheSettingsError
-from come_distill.sources.images import SegmentFrames, to_unit_float
 from come_distill.sources.datasets import LayoutError
+from come_distill.sources.images import SegmentFrames, to_unit_float
+
 from reference import patch_means, reference_file
 from synthetic_cache import small_tartanair
 

@@ -18,6 +18,7 @@ from come_distill.cache.reader import Cache
 from come_distill.cache.shards import LazyFeatures, read_shard
 from come_distill.cache.stream import SegmentStream
 from come_distill.cache.writer import CacheSettingsError, CacheWriteError, CacheWriter, merge_rank_manifests
+
 from synthetic_cache import header, make_cache, segment
 
 FORMATS = ["wds", "h5"]

@@ -12,6 +12,7 @@ from come_distill.cache.builder import BuildConfig, build_cache
 from come_distill.cache.cli import main as come_cache
 from come_distill.cache.reader import Cache
 from come_distill.cache.shards import read_shard
+
 from synthetic_cache import small_tartanair
 
 ARGS = ["--model", "vggt-tiny", "--layer", "2", "4", "--target", "depth", "point", "--image-size", "112x140",

@@ -11,13 +11,14 @@ import torch
 
 from come_distill.backbones import build
 from come_distill.cache.builder import BuildConfig, build_cache
-from come_distill.training.batch_ring import BatchRing, RingCacheDataModule
 from come_distill.cache.reader import Cache
 from come_distill.cache.shards import read_shard
 from come_distill.cache.stream import dequantize
-from come_distill.training.datamodule import CacheDataModule
+from come_distill.training.batch_ring import BatchRing, RingCacheDataModule
 from come_distill.training.cli import DistillCLI
+from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.module import DistillModule
+
 from synthetic_cache import make_cache, small_tartanair
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")

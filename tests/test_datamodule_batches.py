@@ -19,6 +19,7 @@ from come_distill.cache.stream import SegmentStream
 from come_distill.training.augment import SegmentAugment, collate
 from come_distill.training.batch_ring import BatchRing, RingCacheDataModule, RingLoader
 from come_distill.training.datamodule import CacheDataModule
+
 from synthetic_cache import make_cache
 
 

@@ -15,6 +15,7 @@ import torch
 from lightning.pytorch.callbacks import Callback
 
 from come_distill.cache.reader import Cache
+
 from synthetic_cache import make_cache
 
 PER_RANK, STEPS = 2, 4

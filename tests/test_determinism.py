@@ -8,9 +8,10 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.cli import DistillCLI, come_train
+from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.module import DistillModule
+
 from synthetic_cache import make_cache
 
 RING_DATA = "come_distill.training.batch_ring.RingCacheDataModule"

@@ -5,13 +5,14 @@ import shutil
 
 import pytest
 import torch
-from reference import reference_file
 from safetensors import safe_open
 from safetensors.torch import save_file
 
 from come_distill.export.cli import SAFETENSORS_NAME, main
-from come_distill.predictor.io import INFO_KEYS, PREDICTOR_KEYS, load_predictor
 from come_distill.predictor import ConfidencePredictor
+from come_distill.predictor.io import INFO_KEYS, PREDICTOR_KEYS, load_predictor
+
+from reference import reference_file
 
 HPARAMS = dict(
     in_dim=16,

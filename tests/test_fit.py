@@ -10,6 +10,7 @@ import torch
 
 from come_distill.common.errors import UsageError
 from come_distill.training.fit import best_checkpoint, fit_then_test
+
 from synthetic_cache import make_cache
 
 QUIET = [

@@ -18,11 +18,12 @@ from come_distill.cache import builder
 from come_distill.cache.builder import BuildConfig, build_cache, default_workers
 from come_distill.cache.cli import _parser
 from come_distill.cache.cli import main as come_cache
-from come_distill.common.errors import DEBUG_ENV
 from come_distill.cache.format import read_manifest
 from come_distill.cache.reader import Cache
 from come_distill.cache.shards import read_shard
 from come_distill.cache.writer import BUILD_LOCK, CacheLockedError, CacheWriteError, CacheWriter, build_lock
+from come_distill.common.errors import DEBUG_ENV
+
 from synthetic_cache import header, segment, small_tartanair
 
 FLAGS = ["--model", "vggt-tiny", "--layer", "4", "--image-size", "112x112", "--segment-length", "4",

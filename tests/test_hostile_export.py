@@ -13,6 +13,7 @@ from come_distill.export.cli import main as come_export
 from come_distill.predictor import ConfidencePredictor
 from come_distill.predictor.io import load_predictor, save_safetensors
 from come_distill.training.cli import main as come_train
+
 from synthetic_cache import make_cache
 
 HPARAMS = {"in_dim": 16, "latent_dim": 8, "layer": 4, "loss": "ranking", "target": "depth"}

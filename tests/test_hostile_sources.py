@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from come_distill.sources.images import ImageError, load_rgb
 from come_distill.sources.datasets import find_trajectories, make_segments, split_trajectories
+from come_distill.sources.images import ImageError, load_rgb
 
 
 def frames(folder: Path, n: int = 4, size: tuple[int, int] = (16, 16)) -> Path:
@@ -128,8 +128,8 @@ def test_palette_cmyk_la_rgba_bilevel_and_32_bit_modes(tmp_path):
 
 
 def test_16_bit_frames_reach_the_teacher_as_unit_floats_not_white(tmp_path):
-    from come_distill.sources.images import SegmentFrames, to_unit_float
     from come_distill.sources.datasets import Segment
+    from come_distill.sources.images import SegmentFrames, to_unit_float
 
     ramp = np.tile(np.linspace(0, 65535, 28).astype(np.uint16), (28, 1))
     paths = []

@@ -9,11 +9,12 @@ from pathlib import Path
 
 import yaml
 
+from come_distill.sweep.aggregate import Entry, best_variant
 from come_distill.sweep.cli import main
 from come_distill.sweep.grid import Run
-from come_distill.sweep.aggregate import Entry, best_variant
 from come_distill.sweep.report import write_summary
 from come_distill.sweep.runner import Outcome
+
 from synthetic_cache import make_cache
 
 COMMON = ["--trainer.max_steps", "4", "--trainer.val_check_interval", "2", "--trainer.check_val_every_n_epoch",

@@ -16,6 +16,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from come_distill.training.checkpoints import read_checkpoint
 from come_distill.training.cli import main as come_train
+
 from synthetic_cache import make_cache
 
 COMMON = ["--data.num_workers", "0", "--data.batch_size", "4", "--model.latent_dim", "16", "--model.num_pairs", "512",

@@ -10,6 +10,7 @@ import torch
 from PIL import Image
 from torch.utils.data import DataLoader
 
+from come_distill.sources.datasets import Segment
 from come_distill.sources.images import (
     ImageError,
     SegmentFrames,
@@ -20,7 +21,6 @@ from come_distill.sources.images import (
     thumbnail,
     to_unit_float,
 )
-from come_distill.sources.datasets import Segment
 
 
 def _png(path: Path, img: np.ndarray) -> Path:

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import pytest
 
-from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.cli import DistillCLI
+from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.module import DistillModule
+
 from evaluation import split_iou
 from synthetic_cache import make_cache
 

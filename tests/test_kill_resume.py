@@ -15,6 +15,7 @@ import pytest
 from come_distill.cache.builder import BuildConfig, build_cache
 from come_distill.cache.reader import Cache
 from come_distill.cache.shards import read_shard
+
 from synthetic_cache import small_tartanair
 
 FLAGS = ["--model", "vggt-tiny", "--layer", "4", "--image-size", "112x140", "--segment-length", "4",

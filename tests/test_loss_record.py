@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import csv
 
-from synthetic_cache import make_cache
-
-from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.cli import DistillCLI
+from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.loss_record import LOSS_RECORD, read_loss_records
 from come_distill.training.module import DistillModule
+
+from synthetic_cache import make_cache
 
 ARGS = [
     "--seed_everything", "0", "--data.num_workers", "0", "--data.batch_size", "2", "--model.latent_dim", "8",

@@ -6,12 +6,13 @@ import json
 
 import pytest
 import torch
-from reference import reference_file
 
 from come_distill.backbones import Pi3, Pi3Config, Teacher, build
 from come_distill.backbones.dinov2 import imagenet_normalize
 from come_distill.evaluation.masks import expand_mask_to_patches, merge_mask
 from come_distill.merging import MergeSettings, run_dense, run_merged
+
+from reference import reference_file
 
 LAYER = 3
 GRID = (6, 7)  # 84 x 98 pixels: 2 x 2 groups of 3 x 3 and a remainder row and column

@@ -12,12 +12,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from synthetic_cache import small_tartanair
 
 from come_distill.cache.builder import BuildConfig, build_cache
+from come_distill.training.cli import come_train, main, names_data_class
 from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.online import OnlineDataModule, SegmentImages, collate_images, consumer_share
-from come_distill.training.cli import come_train, main, names_data_class
+
+from synthetic_cache import small_tartanair
 
 SIZE = (56, 70)  # 4 x 5 patches of 14
 LAYER, LENGTH, BATCH, STEPS = 4, 4, 2, 4

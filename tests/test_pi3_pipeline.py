@@ -10,10 +10,11 @@ from come_distill.cache.builder import BuildConfig, build_cache, plan_segments
 from come_distill.cache.format import read_manifest
 from come_distill.cache.reader import Cache
 from come_distill.cache.shards import read_shard
-from come_distill.training.datamodule import CacheDataModule
 from come_distill.sources.images import SegmentFrames, to_unit_float
 from come_distill.training.cli import DistillCLI
+from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.module import DistillModule
+
 from evaluation import split_iou
 from reference import patch_means
 from synthetic_cache import small_tartanair

@@ -6,9 +6,10 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from reference import reference_file, reference_state_dict
 
 from come_distill.predictor import ConfidencePredictor, expp1
+
+from reference import reference_file, reference_state_dict
 
 REFERENCE_KEYS = [
     "proj1.weight", "proj1.bias",

@@ -22,9 +22,10 @@ from come_distill.cache.format import CacheError, CorruptShardError, read_manife
 from come_distill.cache.reader import Cache
 from come_distill.cache.shards import read_shard
 from come_distill.cache.stream import SegmentStream
-from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.cli import DistillCLI
+from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.module import DistillModule
+
 from synthetic_cache import make_cache
 
 

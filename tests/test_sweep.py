@@ -12,16 +12,17 @@ import sys
 import pytest
 from PIL import Image
 from scipy import stats
-from synthetic_cache import make_cache
 
 from come_distill.evaluation.masks import MERGE_RATIOS
 from come_distill.evaluation.statistics import t_975
-from come_distill.sweep.cli import main
-from come_distill.sweep.grid import Run
 from come_distill.sweep.aggregate import aggregate
+from come_distill.sweep.cli import main
 from come_distill.sweep.curves import ema, loss_curve, tensorboard_curve
+from come_distill.sweep.grid import Run
 from come_distill.sweep.scoring import evaluate_checkpoint
 from come_distill.training.loss_record import LOSS_RECORD, read_loss_records
+
+from synthetic_cache import make_cache
 
 COMMON = [
     "--trainer.max_steps", "20", "--trainer.val_check_interval", "10", "--trainer.check_val_every_n_epoch", "null",

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from come_distill.sources.datasets import detect_layout, find_trajectories
 from come_distill.demo.synthetic import (
     SKY_DEPTH,
     camera_path,
@@ -19,6 +18,7 @@ from come_distill.demo.synthetic import (
     make_scene,
     rotation_matrix,
 )
+from come_distill.sources.datasets import detect_layout, find_trajectories
 
 PACKAGE = Path(__file__).resolve().parents[1] / "come_distill" / "demo" / "synthetic"
 ENVS = ("abandonedfactory", "neighborhood", "seasidetown")

@@ -6,6 +6,7 @@ import pytest
 
 from come_distill.cache.reader import Cache
 from come_distill.training.datamodule import CacheDataModule
+
 from synthetic_cache import make_cache
 
 

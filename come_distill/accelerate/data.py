@@ -21,8 +21,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from come_distill.cache.builder import BuildConfig, plan_segments
-from come_distill.sources.images import SegmentFrames, to_unit_float
 from come_distill.sources.datasets import Segment
+from come_distill.sources.images import SegmentFrames, to_unit_float
 
 __all__ = ["SPLIT_CHOICES", "Sample", "cover_crop_depth", "depth_file", "load_sample", "plan"]
 

@@ -15,9 +15,9 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from come_distill.accelerate.depth import PIXEL_SETS
 from come_distill.evaluation.statistics import t_975
 from come_distill.evaluation.tables import markdown_table, mean_pm
-from come_distill.accelerate.depth import PIXEL_SETS
 
 __all__ = [
     "COST_KEYS",

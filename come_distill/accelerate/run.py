@@ -18,20 +18,19 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from come_distill.backbones import Pi3, Teacher, build
-from come_distill.cache.builder import pool_per_patch, resolve_device
-from come_distill.sources.datasets import Segment
-from come_distill.predictor.io import load_predictor
-from come_distill.evaluation.masks import MERGE_RATIOS
-from come_distill.merging import MergeSettings, run_dense, run_merged
-from come_distill.predictor import ConfidencePredictor
 from come_distill.accelerate.cost import count_flops, interleaved, paired_ratio
 from come_distill.accelerate.data import Sample, load_sample, plan
 from come_distill.accelerate.depth import DEFAULT_MAX_DEPTH, depth_errors, pixel_mask
 from come_distill.accelerate.figures import FrameView
-from come_distill.evaluation.masks import format_group
 from come_distill.accelerate.scorers import PREDICTOR, SegmentScorer, available, make_scorer
 from come_distill.accelerate.theory import theoretical_flops
+from come_distill.backbones import Pi3, Teacher, build
+from come_distill.cache.builder import pool_per_patch, resolve_device
+from come_distill.evaluation.masks import MERGE_RATIOS, format_group
+from come_distill.merging import MergeSettings, run_dense, run_merged
+from come_distill.predictor import ConfidencePredictor
+from come_distill.predictor.io import load_predictor
+from come_distill.sources.datasets import Segment
 
 __all__ = ["AccelerateConfig", "RunResult", "Setup", "prepare", "run"]
 

@@ -19,8 +19,8 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
-from come_distill.backbones import Pi3Teacher, Teacher, VGGTTeacher
 from come_distill.accelerate.cost import count_flops
+from come_distill.backbones import Pi3Teacher, Teacher, VGGTTeacher
 
 __all__ = ["MERGED_BLOCKS", "block_flops", "merged_blocks", "theoretical_flops"]
 

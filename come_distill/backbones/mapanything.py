@@ -23,9 +23,9 @@ from torch import Tensor, nn
 from come_distill.backbones.checkpoint import CheckpointError
 from come_distill.backbones.dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
 from come_distill.backbones.dpt import FeatureFusionBlock
-from come_distill.common.layers import Block
 from come_distill.backbones.registry import register_preset
 from come_distill.backbones.teacher import NetworkTeacher
+from come_distill.common.layers import Block
 
 __all__ = [
     "MAPANYTHING_CHECKPOINT",

@@ -16,9 +16,9 @@ from torch import Tensor, nn
 
 from come_distill.backbones.dinov2 import DINOV2_SIZES, DINOv2, imagenet_normalize
 from come_distill.backbones.dpt import DPTHead
-from come_distill.common.layers import Block, RotaryPositionEmbedding2D, patch_positions
 from come_distill.backbones.registry import register_preset
 from come_distill.backbones.teacher import NetworkTeacher
+from come_distill.common.layers import Block, RotaryPositionEmbedding2D, patch_positions
 
 __all__ = ["HEADS", "VGGT", "VGGT_1B_CHECKPOINT", "VGGT_TINY", "Aggregator", "VGGTConfig", "VGGTOutput", "VGGTTeacher"]
 

@@ -18,12 +18,12 @@ from torch.utils.data import DataLoader
 
 from come_distill import __version__
 from come_distill.backbones import Teacher, build
-from come_distill.common.errors import UsageError
-from come_distill.cache.format import FEATURE_DTYPES, FORMATS, SPLITS, TARGETS, CacheError, CacheSettings
 from come_distill.cache import options
+from come_distill.cache.format import FEATURE_DTYPES, FORMATS, SPLITS, TARGETS, CacheError, CacheSettings
 from come_distill.cache.options import flag, flag_name
+from come_distill.cache.plan import CachePlan, plan_cache
 from come_distill.cache.writer import SHARD_BYTES, CacheWriter, build_lock
-from come_distill.sources.images import SegmentFrames, collate_segments, to_unit_float
+from come_distill.common.errors import UsageError
 from come_distill.sources.datasets import (
     LAYOUTS,
     Segment,
@@ -34,7 +34,7 @@ from come_distill.sources.datasets import (
     split_by_env,
     split_trajectories,
 )
-from come_distill.cache.plan import CachePlan, plan_cache
+from come_distill.sources.images import SegmentFrames, collate_segments, to_unit_float
 
 __all__ = [
     "BuildConfig",

@@ -22,8 +22,8 @@ import numpy as np
 import webdataset as wds
 
 from come_distill.cache.format import CacheSettings, confidence_field, feature_field, scale_field
-from come_distill.sources.images import default_thumb_size
 from come_distill.sources.datasets import Segment
+from come_distill.sources.images import default_thumb_size
 
 __all__ = ["CachePlan", "plan_cache", "sample_arrays", "free_bytes"]
 

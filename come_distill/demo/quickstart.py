@@ -11,9 +11,9 @@ from come_distill.cache.builder import BuildConfig
 from come_distill.cache.progress import build_with_progress, report
 from come_distill.common.configs import resolve_config
 from come_distill.common.errors import DEBUG_FLAG, run_command
+from come_distill.demo.synthetic import ENV_NAMES, generate_dataset
 from come_distill.evaluation.evaluate import evaluate_baselines
 from come_distill.evaluation.tables import format_table
-from come_distill.demo.synthetic import ENV_NAMES, generate_dataset
 from come_distill.training.fit import fit_then_test
 
 __all__ = ["main"]

@@ -23,11 +23,11 @@ from rich.progress import Progress
 from come_distill.backbones import build
 from come_distill.cache.builder import pool_per_patch
 from come_distill.common.errors import UsageError, run_command
-from come_distill.sources.images import load_rgb, preprocess
-from come_distill.sources.datasets import IMAGE_SUFFIXES
-from come_distill.predictor.io import load_predictor
 from come_distill.evaluation.masks import activate, expand_mask_to_patches, iou, merge_mask, parse_group
 from come_distill.evaluation.pictures import labelled_panels, overlay_mask
+from come_distill.predictor.io import load_predictor
+from come_distill.sources.datasets import IMAGE_SUFFIXES
+from come_distill.sources.images import load_rgb, preprocess
 
 __all__ = ["main", "render_segment"]
 

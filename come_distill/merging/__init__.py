@@ -13,7 +13,6 @@ The building blocks (:func:`merge_tokens`, :func:`split_tokens`, :func:`merged_a
 from come_distill.merging import teachers  # noqa: F401  (registers the VGGT and Pi3 runtimes)
 from come_distill.merging.attention import BACKENDS, merged_attention
 from come_distill.merging.blocks import run_block
-from come_distill.merging.segments import Segments
 from come_distill.merging.runtime import (
     MergedOutput,
     Merger,
@@ -25,6 +24,7 @@ from come_distill.merging.runtime import (
     run_merged,
     runtime_for,
 )
+from come_distill.merging.segments import Segments
 from come_distill.merging.tokens import MODES, MergedTokens, MergeLayout, merge_layout, merge_tokens, split_tokens
 
 __all__ = [

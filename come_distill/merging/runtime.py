@@ -18,7 +18,7 @@ from come_distill.backbones.teacher import Teacher
 from come_distill.evaluation.masks import expand_mask_to_patches, merge_mask
 from come_distill.merging.attention import BACKENDS
 from come_distill.merging.blocks import run_block
-from come_distill.merging.tokens import MODES, MergedTokens, positive_pair, merge_tokens, split_tokens
+from come_distill.merging.tokens import MODES, MergedTokens, merge_tokens, positive_pair, split_tokens
 
 __all__ = [
     "DenseForward",

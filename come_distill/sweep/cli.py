@@ -17,12 +17,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from come_distill.common.errors import run_command
 from come_distill.cache.reader import Cache
+from come_distill.common.errors import run_command
 from come_distill.evaluation.evaluate import evaluate_baselines
+from come_distill.evaluation.masks import MERGE_RATIOS, format_group, parse_group
 from come_distill.evaluation.tables import format_table
-from come_distill.evaluation.masks import MERGE_RATIOS
-from come_distill.evaluation.masks import format_group, parse_group
+from come_distill.sweep.aggregate import Entry, aggregate
+from come_distill.sweep.downstream import add_downstream
 from come_distill.sweep.grid import (
     GROUP_KEY,
     Run,
@@ -34,8 +35,6 @@ from come_distill.sweep.grid import (
     parse_grid,
     split_values,
 )
-from come_distill.sweep.downstream import add_downstream
-from come_distill.sweep.aggregate import Entry, aggregate
 from come_distill.sweep.plots import plot_iou_vs_p, plot_loss_curves
 from come_distill.sweep.report import write_results_csv, write_summary
 from come_distill.sweep.runner import LOG, Outcome, command, execute, plan

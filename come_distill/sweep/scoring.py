@@ -10,9 +10,9 @@ import torch
 
 from come_distill.cache.reader import Cache
 from come_distill.evaluation.evaluate import evaluate_baselines, evaluate_scorer
+from come_distill.evaluation.masks import format_group
 from come_distill.evaluation.scorers import BASELINE_LABELS, BASELINES, predictor_scorer
 from come_distill.predictor.io import load_predictor
-from come_distill.evaluation.masks import format_group
 from come_distill.sweep.grid import Run
 
 __all__ = ["FEATURE_BASELINES", "SPLIT", "baseline_rows", "evaluate_checkpoint", "run_metrics"]

@@ -14,14 +14,14 @@ from lightning.fabric.utilities.exceptions import MisconfigurationException
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
-from come_distill.common.errors import EXPECTED_ERRORS, run_command
 from come_distill.common.configs import resolve_config_args
-from come_distill.training.datamodule import CacheDataModule
+from come_distill.common.errors import EXPECTED_ERRORS, run_command
 from come_distill.predictor import check_finite
 from come_distill.training.checkpoints import check_matches_cache, read_checkpoint, resolve_ckpt_path, resumed_dirpath
+from come_distill.training.datamodule import CacheDataModule
+from come_distill.training.loss_record import LossRecord
 from come_distill.training.module import DistillModule
 from come_distill.training.prediction_writer import PredictionWriter
-from come_distill.training.loss_record import LossRecord
 
 __all__ = ["DistillCLI", "come_train", "main"]
 

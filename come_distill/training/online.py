@@ -23,9 +23,9 @@ from come_distill.cache.builder import BuildConfig, plan_segments, pool_per_patc
 from come_distill.cache.format import CacheError
 from come_distill.cache.reader import Cache
 from come_distill.cache.stream import SegmentStream, buffered_shuffle, dequantize, rank_and_world
-from come_distill.training.augment import SegmentAugment, collate
-from come_distill.sources.images import SegmentFrames, to_unit_float
 from come_distill.sources.datasets import Segment
+from come_distill.sources.images import SegmentFrames, to_unit_float
+from come_distill.training.augment import SegmentAugment, collate
 
 __all__ = ["OnlineDataModule", "SegmentImages", "collate_images", "consumer_share"]
 
