@@ -33,7 +33,7 @@ from come_distill.demo.synthetic import generate_dataset
 from come_distill.training.module import DistillModule
 
 OVERHEAD_TARGET, IOU_TOLERANCE = 1.02, 0.01
-# The come-train flags of tests/test_training.py, seeded, quiet, one device.
+# The come-train flags of tests/training/test_training.py, seeded, quiet, one device.
 FIT = (
     "--seed_everything 0 --data.num_workers 0 --data.batch_size 4 --model.latent_dim 32 --model.num_pairs 4096 "
     "--model.lr 3e-3 --trainer.devices 1 --trainer.check_val_every_n_epoch null --trainer.enable_progress_bar false "

@@ -3,7 +3,7 @@
 Tar shards are predicted to the byte up to the `meta.json` members (their frame sizes are read with the
 frames: a guess that rounds into the same 512-byte blocks as a rule), the manifest to a few per cent.
 HDF5 adds chunk indexes and object headers that h5py lays out itself: that estimate adds a measured
-allowance per dataset (within 1% of real builds in tests/test_cache_plan.py).
+allowance per dataset (within 1% of real builds in tests/cache/test_cache_plan.py).
 """
 
 from __future__ import annotations

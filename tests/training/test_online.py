@@ -20,6 +20,8 @@ from come_distill.training.online import OnlineDataModule, SegmentImages, collat
 
 from synthetic_cache import small_tartanair
 
+HERE = Path(__file__).resolve().parent  # the subprocess imports this module by class path, and the helpers above
+
 SIZE = (56, 70)  # 4 x 5 patches of 14
 LAYER, LENGTH, BATCH, STEPS = 4, 4, 2, 4
 TEACHER = "vggt-tiny-synthetic"
@@ -176,7 +178,7 @@ def test_an_online_checkpoint_is_evaluated_online_or_on_a_cache(dataset, caches,
 
 
 def test_come_train_reads_data_as_a_cache_unless_a_class_is_named(dataset, tmp_path):
-    repo = Path(__file__).resolve().parent.parent
+    repo = Path(__file__).resolve().parents[2]
     tiny = str(repo / "configs" / "tiny.yaml")
     assert not names_data_class(["fit", "--config", tiny])
     assert names_data_class(["fit", "--config", str(repo / "configs" / "tiny-online.yaml")])
@@ -231,7 +233,7 @@ def fit_process(dataset: Path, root: Path, *extra: str) -> dict[str, torch.Tenso
                "--trainer.max_steps", "2", "--trainer.limit_val_batches", "0", "--trainer.logger", "false",
                "--trainer.enable_progress_bar", "false", "--checkpoint.monitor", "null", "--checkpoint.filename",
                "end", "--trainer.default_root_dir", str(root), "--trainer.callbacks", callbacks, *extra]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]),
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), str(HERE.parent), os.environ.get("PYTHONPATH", "")]),
            "OMP_NUM_THREADS": "1"}
     done = subprocess.run(command, env=env, cwd=root, capture_output=True, text=True, timeout=150)
     assert done.returncode == 0, done.stderr[-4000:]
@@ -244,7 +246,7 @@ def test_ddp_ranks_teach_disjoint_segments_to_the_weights_of_one_process(dataset
 
     Rank r takes segments r, r+2, ...: DDP step k sees segments 4k..4k+3, the one-process step's. With the
     z-normalised MSE loss (a mean of per-segment means) and no augmentation the gradients are the same sums in
-    another order; the two biases blind to the loss are rounding noise that Adam scales up (tests/test_ddp.py).
+    another order; the two biases blind to the loss are rounding noise that Adam scales up (tests/training/test_ddp.py).
     """
     ddp = fit_process(dataset, tmp_path / "ddp", "--trainer.strategy", "ddp", "--trainer.devices", "2")
     single = fit_process(dataset, tmp_path / "one", "--trainer.devices", "1", "--data.batch_size", str(2 * BATCH))

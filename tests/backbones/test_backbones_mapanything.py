@@ -28,7 +28,7 @@ from reference import patch_means, reference_file, reference_tensor, relative_er
 from synthetic_cache import make_cache, small_tartanair
 
 TOLERANCE = 1e-4
-CONFIG = Path(__file__).resolve().parents[1] / "configs" / "mapanything.yaml"
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "mapanything.yaml"
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ from come_distill.demo.quickstart import DEFAULT_CONFIG, main
 
 def test_default_config_is_the_shipped_tiny_yaml(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    assert resolve_config(DEFAULT_CONFIG).read_bytes() == (Path(__file__).parents[1] / "configs/tiny.yaml").read_bytes()
+    assert resolve_config(DEFAULT_CONFIG).read_bytes() == (Path(__file__).parents[2] / "configs/tiny.yaml").read_bytes()
 
 
 def test_missing_config_stops_before_any_work(tmp_path, monkeypatch, capsys):

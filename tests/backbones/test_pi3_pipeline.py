@@ -15,7 +15,7 @@ from come_distill.training.cli import DistillCLI
 from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.module import DistillModule
 
-from evaluation import split_iou
+from recomputed import split_iou
 from reference import patch_means
 from synthetic_cache import small_tartanair
 

@@ -21,7 +21,7 @@ HELDOUT_SEED = 7  # training used seed 0 (envs train###) and its held-out report
 
 def training_script() -> ModuleType:
     """``data_prep/train_tiny_teacher.py`` as a module (its data loading, metrics and patch labels)."""
-    path = Path(__file__).resolve().parents[1] / "data_prep" / "train_tiny_teacher.py"
+    path = Path(__file__).resolve().parents[2] / "data_prep" / "train_tiny_teacher.py"
     spec = importlib.util.spec_from_file_location("train_tiny_teacher", path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # its dataclass looks its module up there

@@ -88,7 +88,7 @@ def test_segment_spearman_averages_per_segment():
 
 
 # One frame, two 1x3 groups A, B of raw scores: the raw means put A lower, expp1 once puts B lower, expp1
-# twice A again (tests/test_masks.py). The teacher below merges B at p = 0.5, so only once gives IoU 1.
+# twice A again (tests/evaluation/test_masks.py). The teacher below merges B at p = 0.5, so only once gives IoU 1.
 RAW = torch.tensor([[[[-8.0, 3.0, 3.0, -1.0, 3.5, 0.5]]]])
 TEACHER = torch.tensor([[[[2.0, 2.0, 2.0, 1.0, 1.0, 1.0]]]])
 

@@ -15,7 +15,7 @@ from come_distill.export.cli import main
 from come_distill.predictor import ConfidencePredictor
 from come_distill.predictor.io import INFO_KEYS, load_predictor
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SHA = "ab" * 32
 
 

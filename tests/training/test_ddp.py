@@ -18,6 +18,8 @@ from come_distill.cache.reader import Cache
 
 from synthetic_cache import make_cache
 
+HERE = Path(__file__).resolve().parent  # the subprocess imports this module by class path, and the helpers above
+
 PER_RANK, STEPS = 2, 4
 # The weights can be compared exactly only where the arithmetic is the same in both runs, so these settings
 # remove every source of difference other than the split of the batch across processes:
@@ -61,7 +63,7 @@ def come_train(cache: Path, root: Path, *extra: str) -> Path:
     command = [shutil.which("come-train") or f"{sys.executable} -m come_distill.training.cli", "fit",
                "--data.cache_dir", str(cache), *ARGS, "--trainer.default_root_dir", str(root),
                "--trainer.callbacks", callbacks, *extra]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]),
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), str(HERE.parent), os.environ.get("PYTHONPATH", "")]),
            "OMP_NUM_THREADS": "1"}
     done = subprocess.run(command, env=env, cwd=root, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-4000:]

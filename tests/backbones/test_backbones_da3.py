@@ -21,7 +21,7 @@ from come_distill.training.module import DistillModule
 from reference import reference_file, reference_state_dict, relative_error
 from synthetic_cache import make_cache
 
-CONFIG = Path(__file__).resolve().parents[1] / "configs" / "da3.yaml"
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "da3.yaml"
 
 TOLERANCE = 1e-4
 

@@ -8,7 +8,7 @@ from come_distill.training.cli import DistillCLI
 from come_distill.training.datamodule import CacheDataModule
 from come_distill.training.module import DistillModule
 
-from evaluation import split_iou
+from recomputed import split_iou
 from synthetic_cache import make_cache
 
 QUIET = ["--trainer.accelerator", "cpu", "--trainer.enable_progress_bar", "false",

@@ -20,7 +20,7 @@ from come_distill.demo.synthetic import (
 )
 from come_distill.sources.datasets import detect_layout, find_trajectories
 
-PACKAGE = Path(__file__).resolve().parents[1] / "come_distill" / "demo" / "synthetic"
+PACKAGE = Path(__file__).resolve().parents[2] / "come_distill" / "demo" / "synthetic"
 ENVS = ("abandonedfactory", "neighborhood", "seasidetown")
 SIZE = (120, 160)
 FRAMES = 8
@@ -135,7 +135,7 @@ def test_argument_errors(tmp_path):
 
 
 def test_cli(tmp_path, capsys):
-    path = Path(__file__).resolve().parents[1] / "data_prep" / "generate_tartanair.py"
+    path = Path(__file__).resolve().parents[2] / "data_prep" / "generate_tartanair.py"
     spec = importlib.util.spec_from_file_location("generate_tartanair", path)
     cli = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(cli)
