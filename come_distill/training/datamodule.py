@@ -13,10 +13,29 @@ from come_distill.cache.reader import Cache
 from come_distill.cache.stream import SegmentStream, dequantize
 from come_distill.training.augment import SegmentAugment, collate
 
-__all__ = ["CacheDataModule"]
+__all__ = ["CacheDataModule", "SplitLoaders"]
 
 
-class CacheDataModule(L.LightningDataModule):
+class SplitLoaders(L.LightningDataModule):
+    """Lightning's four loader hooks from one `_loader(split, train)`: train is the split that is augmented."""
+
+    def _loader(self, split: str, train: bool) -> DataLoader:
+        raise NotImplementedError
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", train=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", train=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", train=False)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._loader(self.hparams.predict_split, train=False)
+
+
+class CacheDataModule(SplitLoaders):
     """Reads a `come-cache/1` directory for training (train split), validation, test and predict.
 
     Args:
@@ -119,15 +138,3 @@ class CacheDataModule(L.LightningDataModule):
     def on_after_batch_transfer(self, batch: dict[str, Any], dataloader_idx: int) -> dict[str, Any]:
         """int8 features travel as they are stored and become float16 on the device."""
         return dequantize(batch)
-
-    def train_dataloader(self) -> DataLoader:
-        return self._loader("train", train=True)
-
-    def val_dataloader(self) -> DataLoader:
-        return self._loader("val", train=False)
-
-    def test_dataloader(self) -> DataLoader:
-        return self._loader("test", train=False)
-
-    def predict_dataloader(self) -> DataLoader:
-        return self._loader(self.hparams.predict_split, train=False)

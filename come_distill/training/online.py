@@ -14,7 +14,6 @@ from functools import partial
 from pathlib import Path
 from typing import Any, Iterator
 
-import lightning as L
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
@@ -26,6 +25,7 @@ from come_distill.cache.stream import SegmentStream, buffered_shuffle, dequantiz
 from come_distill.sources.datasets import Segment
 from come_distill.sources.images import SegmentFrames, to_unit_float
 from come_distill.training.augment import SegmentAugment, collate
+from come_distill.training.datamodule import SplitLoaders
 
 __all__ = ["OnlineDataModule", "SegmentImages", "collate_images", "consumer_share"]
 
@@ -136,7 +136,7 @@ def collate_images(
     return batch
 
 
-class OnlineDataModule(L.LightningDataModule):
+class OnlineDataModule(SplitLoaders):
     """Image segments through the frozen teacher on the training device: the batches a cache would give.
 
     Args:
@@ -293,15 +293,3 @@ class OnlineDataModule(L.LightningDataModule):
     def on_after_batch_transfer(self, batch: dict[str, Any], dataloader_idx: int) -> dict[str, Any]:
         """Image batches go through the teacher; batches of an evaluation cache are dequantised as usual."""
         return self.teach(batch) if "images" in batch else dequantize(batch)
-
-    def train_dataloader(self) -> DataLoader:
-        return self._loader("train", train=True)
-
-    def val_dataloader(self) -> DataLoader:
-        return self._loader("val", train=False)
-
-    def test_dataloader(self) -> DataLoader:
-        return self._loader("test", train=False)
-
-    def predict_dataloader(self) -> DataLoader:
-        return self._loader(self.hparams.predict_split, train=False)
