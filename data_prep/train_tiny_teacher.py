@@ -46,8 +46,9 @@ from torch import Tensor
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 from come_distill.backbones.presets_trained import VGGT_TINY_SYNTHETIC_CHECKPOINT
+from come_distill.backbones.teacher import pool_per_patch
 from come_distill.backbones.vggt import VGGT, VGGT_TINY, VGGTConfig
-from come_distill.cache.builder import pool_per_patch, resolve_device
+from come_distill.common.devices import resolve_device
 from come_distill.demo.synthetic import SKY_DEPTH, generate_dataset
 from come_distill.sources.datasets import find_trajectories
 from come_distill.sources.images import load_rgb, preprocess

@@ -49,7 +49,7 @@ DENSE_EQUAL = "tests/merging/test_merging.py::test_bias_makes_merged_attention_e
 
 MUTANTS = (
     # ---- cache: pooling, write errors, resume, int8, checksums, sharding ---------------------------------
-    Mutant("pool-max", "come_distill/cache/builder.py",
+    Mutant("pool-max", "come_distill/backbones/teacher.py",
            "F.avg_pool2d(confidence.reshape(b * s, 1, h, w).float(), patch_size)",
            "F.max_pool2d(confidence.reshape(b * s, 1, h, w).float(), patch_size)",
            ("tests/cache/test_cache_builder.py::test_pooling_is_the_mean_of_each_patch_as_in_the_vggt_golden",),

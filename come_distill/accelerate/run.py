@@ -25,7 +25,8 @@ from come_distill.accelerate.figures import FrameView
 from come_distill.accelerate.scorers import PREDICTOR, SegmentScorer, available, make_scorer
 from come_distill.accelerate.theory import theoretical_flops
 from come_distill.backbones import Pi3, Teacher, build
-from come_distill.cache.builder import pool_per_patch, resolve_device
+from come_distill.backbones.teacher import pool_per_patch
+from come_distill.common.devices import resolve_device
 from come_distill.evaluation.masks import MERGE_RATIOS, format_group
 from come_distill.merging import MergeSettings, run_dense, run_merged
 from come_distill.predictor import ConfidencePredictor

@@ -16,11 +16,12 @@ from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from come_distill.backbones.checkpoint import CheckpointInfo, build_network
 
-__all__ = ["NetworkTeacher", "Teacher", "TeacherOutput"]
+__all__ = ["NetworkTeacher", "Teacher", "TeacherOutput", "pool_per_patch"]
 
 T = TypeVar("T", bound="NetworkTeacher")
 
@@ -255,3 +256,10 @@ class NetworkTeacher(Teacher):
     ) -> tuple[dict[int, Tensor], dict[str, Tensor]]:
         """One pass of the network: features ``{layer: [B, S, h, w, C]}`` and confidence ``{target: [B, S, H, W]}``
         of the (base) ``targets``; with none, only the encoder up to the last layer needs to run."""
+
+
+def pool_per_patch(confidence: torch.Tensor, patch_size: int) -> torch.Tensor:
+    """Average per-pixel confidence [B,S,H,W] over each patch -> [B,S,H/p,W/p] (DESIGN.md)."""
+    b, s, h, w = confidence.shape
+    pooled = F.avg_pool2d(confidence.reshape(b * s, 1, h, w).float(), patch_size)
+    return pooled.reshape(b, s, h // patch_size, w // patch_size)

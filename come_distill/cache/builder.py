@@ -13,16 +13,17 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 from come_distill import __version__
 from come_distill.backbones import Teacher, build
+from come_distill.backbones.teacher import pool_per_patch
 from come_distill.cache import options
 from come_distill.cache.format import FEATURE_DTYPES, FORMATS, SPLITS, TARGETS, CacheError, CacheSettings
 from come_distill.cache.options import flag, flag_name
 from come_distill.cache.plan import CachePlan, plan_cache
 from come_distill.cache.writer import SHARD_BYTES, CacheWriter, build_lock
+from come_distill.common.devices import resolve_device
 from come_distill.common.errors import UsageError
 from come_distill.sources.datasets import (
     LAYOUTS,
@@ -48,8 +49,6 @@ __all__ = [
     "default_workers",
     "plan_build",
     "plan_segments",
-    "pool_per_patch",
-    "resolve_device",
 ]
 
 
@@ -138,13 +137,6 @@ class EmptyCacheError(CacheError):
     """A build that ended with no segment in the cache (every one skipped)."""
 
 
-def pool_per_patch(confidence: torch.Tensor, patch_size: int) -> torch.Tensor:
-    """Average per-pixel confidence [B,S,H,W] over each patch -> [B,S,H/p,W/p] (DESIGN.md)."""
-    b, s, h, w = confidence.shape
-    pooled = F.avg_pool2d(confidence.reshape(b * s, 1, h, w).float(), patch_size)
-    return pooled.reshape(b, s, h // patch_size, w // patch_size)
-
-
 def copy_to_host(tensors: dict[str, dict[Any, torch.Tensor]]) -> tuple[dict[str, dict[Any, torch.Tensor]], Any]:
     """Host copies of `{group: {name: tensor}}` and a CUDA event that marks them done (None when they already are).
 
@@ -161,22 +153,6 @@ def copy_to_host(tensors: dict[str, dict[Any, torch.Tensor]]) -> tuple[dict[str,
     ready = torch.cuda.Event()
     ready.record()
     return host, ready
-
-
-def resolve_device(device: str) -> torch.device:
-    """`auto` = this process's GPU (LOCAL_RANK under torchrun) when there is one, else the CPU."""
-    if device == "auto":
-        device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu"
-    try:
-        resolved = torch.device(device)
-    except RuntimeError as err:
-        raise UsageError(f"--device {device!r} is not a device ({err}); use auto, cpu, cuda or cuda:N") from None
-    if resolved.type == "cuda":
-        if not torch.cuda.is_available():
-            raise UsageError(f"--device {device}: this torch build or machine has no CUDA GPU; use --device cpu")
-        if (resolved.index or 0) >= torch.cuda.device_count():
-            raise UsageError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA GPU(s)")
-    return resolved
 
 
 def check_writable(out: Path) -> None:

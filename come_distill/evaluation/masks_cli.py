@@ -21,7 +21,7 @@ from PIL import Image
 from rich.progress import Progress
 
 from come_distill.backbones import build
-from come_distill.cache.builder import pool_per_patch
+from come_distill.backbones.teacher import pool_per_patch
 from come_distill.common.errors import UsageError, run_command
 from come_distill.evaluation.masks import activate, expand_mask_to_patches, iou, merge_mask, parse_group
 from come_distill.evaluation.pictures import labelled_panels, overlay_mask

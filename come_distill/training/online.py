@@ -18,7 +18,8 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from come_distill.backbones import Teacher, build
-from come_distill.cache.builder import BuildConfig, plan_segments, pool_per_patch, sample_key
+from come_distill.backbones.teacher import pool_per_patch
+from come_distill.cache.builder import BuildConfig, plan_segments, sample_key
 from come_distill.cache.format import CacheError
 from come_distill.cache.reader import Cache
 from come_distill.cache.stream import SegmentStream, buffered_shuffle, dequantize, rank_and_world

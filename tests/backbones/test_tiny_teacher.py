@@ -13,7 +13,7 @@ from scipy.stats import mannwhitneyu, spearmanr
 
 from come_distill.backbones import build
 from come_distill.backbones.presets_trained import VGGT_TINY_SYNTHETIC_CHECKPOINT
-from come_distill.cache.builder import pool_per_patch
+from come_distill.backbones.teacher import pool_per_patch
 from come_distill.demo.synthetic import SKY_DEPTH
 
 HELDOUT_SEED = 7  # training used seed 0 (envs train###) and its held-out report seed 1 (envs heldout###)

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from come_distill.backbones import GenericTeacher, build
-from come_distill.cache.builder import BuildConfig, build_cache, copy_to_host, plan_segments, pool_per_patch
+from come_distill.backbones.teacher import pool_per_patch
+from come_distill.cache.builder import BuildConfig, build_cache, copy_to_host, plan_segments
 from come_distill.cache.cli import main as come_cache
 from come_distill.cache.format import read_manifest
 from come_distill.cache.reader import Cache

@@ -10,7 +10,7 @@ import torch
 from PIL import Image
 
 from come_distill.backbones import build
-from come_distill.cache.builder import pool_per_patch
+from come_distill.backbones.teacher import pool_per_patch
 from come_distill.evaluation.masks import activate, expand_mask_to_patches, iou, merge_mask
 from come_distill.evaluation.masks_cli import main
 from come_distill.evaluation.pictures import LABEL_HEIGHT, overlay_mask
