@@ -25,6 +25,7 @@ from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 from come_distill.accelerate.cost import interleaved, paired_ratio, sync  # noqa: E402  (the one timing loop)
 from come_distill.backbones.vggt import VGGT  # noqa: E402
 from come_distill.common.devices import resolve_device  # noqa: E402
+from come_distill.evaluation.tables import markdown_table  # noqa: E402
 from come_distill.cache.format import CacheSettings  # noqa: E402
 from come_distill.cache.writer import CacheWriter  # noqa: E402
 
@@ -36,8 +37,8 @@ __all__ = [
     "interleaved",
     "machine",
     "main",
-    "markdown_table",
     "paired_ratio",
+    "results_table",
     "setup",
     "sync",
     "vggt_flops",
@@ -186,11 +187,11 @@ def write_learnable_cache(
     return root
 
 
-def markdown_table(results: Sequence[Result], info: Mapping[str, str]) -> str:
+def results_table(results: Sequence[Result], info: Mapping[str, str]) -> str:
     """The results as a Markdown table, with the machine they were measured on."""
-    lines = ["| figure | measured | target | result | details |", "|---|---|---|---|---|"]
-    for r in results:
-        lines.append(f"| {r.figure} | {r.measured} | {r.target} | {'pass' if r.passed else 'MISS'} | {r.details} |")
+    lines = markdown_table(["figure", "measured", "target", "result", "details"], (
+        [r.figure, str(r.measured), str(r.target), "pass" if r.passed else "MISS", r.details] for r in results
+    ))
     lines.append("")
     steal = f"; CPU time stolen by the VM host during the run: {info['steal']} of busy time" if "steal" in info else ""
     lines.append(
@@ -206,4 +207,4 @@ def main(
     args = arguments(description).parse_args(argv)
     device = setup(args)
     start = cpu_times()
-    print(markdown_table(run(args.quick, device), machine(device, since=start)))
+    print(results_table(run(args.quick, device), machine(device, since=start)))

@@ -21,7 +21,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
-from common import Result, arguments, cpu_times, machine, markdown_table, setup
+from common import Result, arguments, cpu_times, machine, results_table, setup
 
 ROOT = Path(__file__).resolve().parent.parent
 TESTS = ("tests/test_cuda.py", "tests/merging/test_merging_cuda.py")
@@ -121,7 +121,7 @@ def main(argv: list[str]) -> int:
         start = time.perf_counter()
         results += PARTS[part](device)
         print(f"gpu_check: {part} took {time.perf_counter() - start:.0f} s", flush=True)
-        table = f"{title(device)}\n\n{markdown_table(results, machine(device, since=started))}"
+        table = f"{title(device)}\n\n{results_table(results, machine(device, since=started))}"
         write_table(table, command, args.out, args.markdown)
     print(table)
     return 0 if all(r.passed for r in results) else 1

@@ -21,7 +21,7 @@ import bench_predictor_flops
 import bench_storage
 import bench_teacher_path
 import bench_train_input
-from common import Result, arguments, cpu_times, machine, markdown_table, setup
+from common import Result, arguments, cpu_times, machine, results_table, setup
 
 BENCHMARKS = {
     "cache_overhead": bench_cache_overhead,
@@ -62,7 +62,7 @@ def main(argv: list[str]) -> None:
             print(f"{'pass' if row.passed else 'MISS'}  {row.figure}: {row.measured} (target {row.target})", flush=True)
         print(f"      {name} took {time.perf_counter() - start:.0f} s", flush=True)
         results += rows
-    table = markdown_table(results, machine(device, since=started))
+    table = results_table(results, machine(device, since=started))
     print(f"\n{table}")
     for path in args.markdown:
         write_markdown(path, table, " ".join(["python benchmarks/run_all.py", *argv]))
