@@ -13,7 +13,6 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from come_distill.backbones.dinov2 import imagenet_normalize
 from come_distill.backbones.mapanything import MapAnything, view_position
 from come_distill.merging.runtime import Merger
 from come_distill.merging.tokens import MergedTokens, MergeLayout
@@ -107,13 +106,7 @@ def merged_mapanything(
     blocks (global ones over each sequence and its scale token, per-view ones per view)."""
     batch, frames, _, height, width = images.shape
     vit, sharing = model.vit, model.info_sharing
-    x = vit.prepare_tokens(imagenet_normalize(images).reshape(batch * frames, 3, height, width))
-    for block in vit.blocks[:layer]:
-        x = block(x)
-    merged = merger(x, vit.num_prefix_tokens)
-    for block in vit.blocks[layer:]:
-        merged = merger.block(block, merged)
-    merged = merged.with_tokens(vit.norm(merged.tokens))
+    x, merged = merger.encode(vit, images, layer)
     cls = merged.tokens[merged.index[:, :1].flatten()][:, None]
     fused = merged.with_tokens(model.fusion_norm_layer(merged.tokens)).with_specials(cls)
     first = _first_view(fused, frames)[:, None]

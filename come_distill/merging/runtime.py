@@ -14,6 +14,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from come_distill.backbones.dinov2 import DINOv2, imagenet_normalize
 from come_distill.backbones.teacher import Teacher
 from come_distill.evaluation.masks import expand_mask_to_patches, merge_mask
 from come_distill.merging.attention import BACKENDS
@@ -120,6 +121,17 @@ class Merger:
     def block(self, block: nn.Module, merged: MergedTokens, pos: Tensor | None = None) -> MergedTokens:
         """Run ``block`` on ``merged`` with the settings' bias and attention backend."""
         return run_block(block, merged, pos, bias=self.settings.bias, backend=self.settings.attention)
+
+    def encode(self, encoder: DINOv2, images: Tensor, layer: int) -> tuple[Tensor, MergedTokens]:
+        """A DINOv2 encoder on ``images`` [B,S,3,H,W]: dense through block ``layer``, merged there, its other
+        blocks on the packed tokens, then its final norm; returns the dense layer-``layer`` tokens and the result."""
+        x = encoder.prepare_tokens(imagenet_normalize(images).reshape(self.batch * self.frames, *images.shape[2:]))
+        for block in encoder.blocks[:layer]:
+            x = block(x)
+        merged = self(x, encoder.num_prefix_tokens)
+        for block in encoder.blocks[layer:]:
+            merged = self.block(block, merged)
+        return x, merged.with_tokens(encoder.norm(merged.tokens))
 
     def split(self, merged: MergedTokens, fill: Tensor | None = None) -> Tensor:
         """Dense ``[B*S, N, C]`` from ``merged`` (``fill``: the values of dropped tokens in ``drop`` mode)."""

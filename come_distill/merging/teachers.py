@@ -13,7 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from come_distill.backbones.da3 import DA3
-from come_distill.backbones.dinov2 import DINOv2, imagenet_normalize
+from come_distill.backbones.dinov2 import DINOv2
 from come_distill.backbones.mapanything import MapAnything
 from come_distill.backbones.pi3 import Pi3
 from come_distill.backbones.vggt import VGGT
@@ -29,14 +29,8 @@ def _encode_merged(
 ) -> tuple[MergedTokens, Tensor | None]:
     """DINOv2 dense through block ``layer``, merged after it, normed, its class and register tokens replaced by
     the decoder's ``specials`` ``[B*S, R, C]``: the packed tokens, and in drop mode the dense fill."""
-    batch, frames, _, height, width = images.shape
-    x = encoder.prepare_tokens(imagenet_normalize(images).reshape(batch * frames, 3, height, width))
-    for block in encoder.blocks[:layer]:
-        x = block(x)
-    merged = merger(x, encoder.num_prefix_tokens)
-    for block in encoder.blocks[layer:]:
-        merged = merger.block(block, merged)
-    merged = merged.with_tokens(encoder.norm(merged.tokens)).with_specials(specials)
+    x, merged = merger.encode(encoder, images, layer)
+    merged = merged.with_specials(specials)
     dropped = merger.dropped_values(x[:, encoder.num_prefix_tokens :], encoder.norm)
     return merged, None if dropped is None else torch.cat((specials.to(dropped.dtype), dropped), dim=1)
 
