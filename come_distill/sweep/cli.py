@@ -99,7 +99,8 @@ def _title(out: Path, settings: list[dict[str, Any]], grid: dict[str, list[str]]
     caches = []
     for cache_dir in dict.fromkeys(s["cache_dir"] for s in settings):
         cache = Cache(cache_dir)
-        shown = cache.root.relative_to(Path.cwd()) if cache.root.is_relative_to(Path.cwd()) else cache.root
+        root = cache.root
+        shown = root.relative_to(Path.cwd()) if isinstance(root, Path) and root.is_relative_to(Path.cwd()) else root
         caches.append(f"cache {shown} (backbone {cache.backbone.get('name', 'unknown')}, cached layers {cache.layers})")
     return f"sweep {out.name}: {swept or 'one configuration'}, {count} seed{'s' * (count != 1)}; " + "; ".join(caches)
 

@@ -15,6 +15,7 @@ import yaml
 from jsonargparse import Namespace
 from lightning.pytorch.cli import LightningArgumentParser
 
+from come_distill.cache.remote import is_url
 from come_distill.common.cli import format_group, parse_group, parse_ratio, parse_seed
 from come_distill.common.configs import resolve_config_args
 from come_distill.training.cli import DistillCLI, come_train
@@ -262,7 +263,7 @@ def check_runs(runs: list[Run], grid_keys: list[str]) -> list[Run]:
         except ArgumentError as err:
             raise SweepError(f"grid point {run.variant}: {err}") from None
         settings = {
-            "cache_dir": str(Path(cfg.data.cache_dir).resolve()),
+            "cache_dir": cache_location(cfg.data.cache_dir),
             "layer": cfg.data.layer,
             "target": cfg.data.target,
             "loss": cfg.model.loss,
@@ -271,3 +272,8 @@ def check_runs(runs: list[Run], grid_keys: list[str]) -> list[Run]:
         }
         checked.append(replace(run, settings=settings, fingerprint=fingerprint(parser, cfg)))
     return checked
+
+
+def cache_location(cache_dir: str | Path) -> str:
+    """A run's cache as the sweep records it: a URL as given (s3://, http://), a path made absolute."""
+    return str(cache_dir) if is_url(cache_dir) else str(Path(cache_dir).resolve())
