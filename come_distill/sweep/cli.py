@@ -42,7 +42,7 @@ from come_distill.sweep.grid import (
     parse_grid,
 )
 from come_distill.sweep.options import BaselinesOptions, EvaluateOptions, RunOptions
-from come_distill.sweep.plots import plot_iou_vs_p, plot_loss_curves
+from come_distill.sweep.plots import numeric_key, plot_iou_vs_p, plot_iou_vs_value, plot_loss_curves, value_figure_name
 from come_distill.sweep.report import write_results_csv, write_summary
 from come_distill.sweep.runner import LOG, CacheIdentities, Outcome, command, execute, plan, stale_reason
 from come_distill.sweep.scoring import SPLIT, baseline_rows, run_metrics
@@ -134,6 +134,7 @@ def report_sweep(out: Path, spec: dict[str, Any], outcomes: list[Outcome], downs
         for g in groups
     ]
     write_results_csv(out / "results.csv", entries, failed, list(spec["grid"]), ratios)
+    outputs = ["results.csv", "summary.md", "iou_vs_p.png", "loss_curves.png"]
     if finished:
         baselines = baseline_rows(settings, groups, ratios, out / "baselines.json")
         title = _title(out, settings, spec["grid"], spec.get("seeds") or [])
@@ -141,13 +142,16 @@ def report_sweep(out: Path, spec: dict[str, Any], outcomes: list[Outcome], downs
         write_summary(out / "summary.md", title, entries, baselines, failed, names, ratios)
         plot_iou_vs_p(out / "iou_vs_p.png", title, entries, baselines, names, ratios)
         plot_loss_curves(out / "loss_curves.png", title, [o.run for o in finished])
+        if key := numeric_key(spec["grid"]):
+            outputs.append(value_figure_name(key))
+            plot_iou_vs_value(out / outputs[-1], title, entries, baselines, key, names, ratios)
         if downstream:
             add_downstream(out, entries)
         for name in names:
             print(f"\n{title}, group {name}, {SPLIT} split (means)\n{_console_table(entries, baselines, name, ratios)}")
     print(
         f"\n{len(finished)} runs finished, {len(failed)} failed; outputs in {out}/ "
-        "(results.csv, summary.md, iou_vs_p.png, loss_curves.png)"
+        f"({', '.join(outputs)})"
     )
     for o in failed:
         print(f"  FAILED {o.run.name}: {o.message} (log: {o.log})")

@@ -1,21 +1,24 @@
-"""A sweep's figures: iou_vs_p.png (IoU against merge ratio per group) and loss_curves.png, each with its sidecar."""
+"""A sweep's figures: iou_vs_p.png (IoU against merge ratio per group), loss_curves.png and, for a sweep of one
+numeric key, iou_vs_KEY.png (IoU against the swept value), each with its sidecar."""
 
 from __future__ import annotations
 
 import statistics
 from pathlib import Path
+from typing import Any
 
 from matplotlib import colormaps
 from matplotlib.figure import Figure
 
 from come_distill.common.cli import parse_group
 from come_distill.evaluation.metrics import iou_key
+from come_distill.evaluation.scorers import scorer_label
 from come_distill.evaluation.plots import Panel, save_figure
 from come_distill.sweep.aggregate import Entry, aggregate, variants
 from come_distill.sweep.curves import LOSS_TAG, SMOOTHING_SHARE, ema, ema_weight, loss_curve
 from come_distill.sweep.grid import Run
 
-__all__ = ["plot_iou_vs_p", "plot_loss_curves"]
+__all__ = ["numeric_key", "plot_iou_vs_p", "plot_iou_vs_value", "plot_loss_curves", "value_figure_name"]
 
 SEGMENTS = "test segments"
 """What a one-seed variant's bars are over (MergeMaskIoU's interval)."""
@@ -136,3 +139,65 @@ def plot_loss_curves(path: Path, title: str, runs: list[Run]) -> None:
         panel.ax.grid(alpha=0.3)
         panel.ax.legend(loc="upper right", fontsize="small")
     _save(fig, panels, path, title)
+
+
+def numeric_key(grid: dict[str, list[Any]]) -> str | None:
+    """The grid's one key when it is the only one and has three or more numeric values (a scaling sweep), else None."""
+    if len(grid) != 1:
+        return None
+    (key, values), = grid.items()
+    try:
+        numbers = {float(v) for v in values if not isinstance(v, bool)}
+    except (TypeError, ValueError):
+        return None
+    return key if len(numbers) >= 3 and len(numbers) == len(values) else None
+
+
+def value_figure_name(key: str) -> str:
+    """`iou_vs_train_fraction.png` for `data.train_fraction`: the figure of IoU against a swept key."""
+    return f"iou_vs_{key.rsplit('.', 1)[-1]}.png"
+
+
+def plot_iou_vs_value(
+    path: Path,
+    title: str,
+    entries: list[Entry],
+    baselines: dict[str, dict[str, dict[str, float]]],
+    key: str,
+    groups: list[str],
+    ratios: tuple[float, ...],
+) -> None:
+    """IoU against the value of the one swept key, a panel per group: mean IoU, IoU at the lowest ratio and at 0.5
+    (where swept), each with 95% interval bars as in iou_vs_p, and the random baseline's value of each as a dashed
+    line of its colour. A log axis when the values are positive and span 8x or more (fractions, step counts)."""
+    groups = sorted(groups, key=parse_group)
+    shown = {iou_key(p): f"IoU@{p:g}" for p in dict.fromkeys([min(ratios), *(r for r in ratios if r == 0.5)])}
+    shown["iou_mean"] = "mean IoU"
+    fig = Figure(figsize=(6.5 * len(groups) + 2.5, 4.8), layout="constrained")
+    axes = fig.subplots(1, len(groups), squeeze=False, sharey=True)
+    panels = [Panel(ax) for ax in axes[0]]
+    random = baselines.get(scorer_label("random"))
+    overs = set()
+    for panel, group in zip(panels, groups):
+        points = sorted((float(es[0].run.values[key]), es) for es in variants(entries, group).values())
+        xs = [x for x, _ in points]
+        cells = [aggregate([e.metrics for e in es], ratios) for _, es in points]
+        overs.update(over.removesuffix(" (t)") for _, over in cells)
+        for i, name in enumerate(shown):
+            column = [c[name] for c, _ in cells]
+            panel.errorbar(xs, [c.mean for c in column], [c.span()[0] for c in column], [c.span()[1] for c in column],
+                           label=shown[name], meta={"metric": name}, color=f"C{i}", marker="o", capsize=3)
+            if random is not None:
+                panel.reference(f"random scores ({shown[name]})", y=random[group][name], legend=True,
+                                color=f"C{i}", linestyle="--", linewidth=0.9)
+        if xs and min(xs) > 0 and max(xs) >= 8 * min(xs):
+            panel.ax.set_xscale("log")
+            panel.ax.set_xticks(xs, [f"{x:g}" for x in xs])
+            panel.ax.minorticks_off()
+        panel.set(title=f"group {group}", xlabel=key, ylim=(0.0, 1.05))
+        panel.ax.grid(alpha=0.3)
+    panels[0].set(ylabel="merge-mask IoU with the teacher (test)")
+    axes[0][-1].legend(loc="center left", bbox_to_anchor=(1.02, 0.5), fontsize="small")
+    caption = bars_caption(overs)
+    fig.supxlabel(caption, fontsize="small")
+    _save(fig, panels, path, title, bars=caption)

@@ -117,3 +117,30 @@ def test_loss_curves_take_the_ema_sized_to_the_run(tmp_path, drawn):
     assert line["y"][-1] - (1.5) <= SMOOTHING_SHARE * steps  # ends within 5% of the run of the data's end
     smoothed = next(a for a in drawn["loss_curves.png"].axes[0].get_lines() if a.get_label() == "ranking (n=2)")
     assert smoothed.get_ydata().tolist() == pytest.approx(line["y"])
+
+
+def test_a_numeric_grid_key_gets_iou_against_its_values(tmp_path, drawn):
+    assert plots.numeric_key({"data.train_fraction": [0.0625, 0.25, 1.0]}) == "data.train_fraction"
+    assert plots.numeric_key({"data.train_fraction": [0.25, 1.0]}) is None  # two points are not a curve
+    assert plots.numeric_key({"model.loss": ["ranking", "mse", "x"]}) is None
+    assert plots.numeric_key({"a": [1, 2, 3], "b": [1, 2, 3]}) is None
+    assert plots.value_figure_name("data.train_fraction") == "iou_vs_train_fraction.png"
+    fractions = {"1.0": (0.8, 0.82), "0.0625": (0.5, 0.6), "0.25": (0.7, 0.71)}  # out of order on purpose
+    entries = [Entry(Run(f"f={f},seed={s}", f"f={f}", {"data.train_fraction": f}, s, [], tmp_path, {}), GROUP,
+                     metrics(v), {}) for f, values in fractions.items() for s, v in enumerate(values)]
+    baselines = {scorer_label("random"): {GROUP: metrics(0.1)}, scorer_label("tome"): {GROUP: metrics(0.2)}}
+    path = tmp_path / "iou_vs_train_fraction.png"
+    plots.plot_iou_vs_value(path, "sweep", entries, baselines, "data.train_fraction", [GROUP], RATIOS)
+    panel = json.loads(path.with_suffix(".json").read_text())["panels"][0]
+    lines = {line["label"]: line for line in panel["lines"]}
+    assert list(lines) == ["IoU@0.3", "IoU@0.5", "mean IoU"]
+    for label, key in (("IoU@0.3", iou_key(0.3)), ("mean IoU", "iou_mean")):
+        assert lines[label]["x"] == [0.0625, 0.25, 1.0]
+        for x, y, bar in zip(lines[label]["x"], lines[label]["y"], lines[label]["yerr"]):
+            seeds = [metrics(v)[key] for v in fractions[str(x)]]
+            mean, low, high = student_t(seeds, (0.0, 1.0))
+            assert y == pytest.approx(mean) and bar == pytest.approx([low, high])
+    assert {r["label"]: r["y"] for r in panel["references"]} == pytest.approx(
+        {"random scores (IoU@0.3)": metrics(0.1)[iou_key(0.3)], "random scores (IoU@0.5)": metrics(0.1)[iou_key(0.5)],
+         "random scores (mean IoU)": metrics(0.1)["iou_mean"]})
+    assert panel["xlabel"] == "data.train_fraction" and drawn[path.name].axes[0].get_xscale() == "log"
