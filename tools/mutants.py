@@ -767,6 +767,27 @@ MUTANTS = (
            ("tests/accelerate/test_hostile_values.py::"
             "test_a_depth_map_of_another_aspect_ratio_is_refused_naming_the_file",),
            "a depth map taller than its frame's aspect ratio is stretched onto it and compared misaligned"),
+    # ---- this session: sweeps on remote caches, the swept-value figure, the manifest's mode ----
+    Mutant("sweep-resolves-a-cache-url-as-a-path", "come_distill/sweep/grid.py",
+           "return str(cache_dir) if is_url(cache_dir) else str(Path(cache_dir).resolve())",
+           "return str(Path(cache_dir).resolve())",
+           ("tests/sweep/test_sweep_remote_cache.py",),
+           "come-sweep on an http:// or s3:// cache trains its runs, then looks for the cache at <cwd>/http:/..."),
+    Mutant("value-figure-bars-of-the-first-seed", "come_distill/sweep/plots.py",
+           "cells = [aggregate([e.metrics for e in es], ratios) for _, es in points]",
+           "cells = [aggregate([es[0].metrics], ratios) for _, es in points]",
+           ("tests/sweep/test_sweep_figures.py::test_a_numeric_grid_key_gets_iou_against_its_values",),
+           "iou_vs_KEY.png draws each value's first seed, not the mean and interval over its seeds"),
+    Mutant("value-figure-unsorted", "come_distill/sweep/plots.py",
+           "points = sorted((float(es[0].run.values[key]), es) for es in variants(entries, group).values())",
+           "points = [(float(es[0].run.values[key]), es) for es in variants(entries, group).values()]",
+           ("tests/sweep/test_sweep_figures.py::test_a_numeric_grid_key_gets_iou_against_its_values",),
+           "iou_vs_KEY.png joins the values in grid order, a zigzag when the grid is not sorted"),
+    Mutant("manifest-private-mode", "come_distill/cache/manifest.py",
+           '    write_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\\n", sync=True)',
+           '    write_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\\n", sync=True)\n    path.chmod(0o600)',
+           ("tests/cache/test_cache_io.py::test_round_trip_keeps_every_field",),
+           "manifest.json is 0600 where its shards are 0644: a cache shared on a server is unreadable to the group"),
 )
 
 

@@ -9,15 +9,14 @@ files of an interrupted run removed, but only files named as this build's own sh
 from __future__ import annotations
 
 import json
-import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from come_distill.cache.formats import ANY_RANK, shard_pattern
 from come_distill.cache.lock import BUILD_LOCK, manifest_lock
 from come_distill.cache.schema import SCHEMA, CacheError, CacheSettings
+from come_distill.common.files import write_atomic
 from come_distill.common.hashing import file_sha256
 from come_distill.common.paths import check_name, inside
 
@@ -37,19 +36,8 @@ class CacheSettingsError(CacheError):
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
-    """Write JSON to a temporary file in the same directory, fsync, then rename over `path`."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=True)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """The manifest's JSON written whole (`common.files.write_atomic`, synced: it marks the shards finished)."""
+    write_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\n", sync=True)
 
 
 def read_manifest(root: Path, name: str = MANIFEST) -> dict[str, Any]:

@@ -21,6 +21,7 @@ from come_distill.cache.reader import Cache
 from come_distill.cache.schema import CacheError, CorruptShardError, quantize_int8
 from come_distill.cache.stream import SegmentStream
 from come_distill.cache.writer import CacheWriteError, CacheWriter
+from come_distill.common.files import new_file_mode
 
 from synthetic_cache import header, make_cache, segment
 
@@ -64,6 +65,8 @@ def test_round_trip_keeps_every_field(tmp_path, fmt):
     m = read_manifest(tmp_path)
     assert m["schema"] == "come-cache/1" and m["complete"] is True
     assert all(s["sha256"] and s["bytes"] > 0 for s in m["splits"]["train"]["shards"])
+    modes = {p.name: p.stat().st_mode & 0o777 for p in tmp_path.iterdir() if not p.name.startswith(".")}
+    assert set(modes.values()) == {new_file_mode()}, modes  # the manifest readable as its shards are (was 0600)
 
 
 @pytest.mark.parametrize("fmt", FORMATS)
@@ -159,7 +162,7 @@ WRITE_STEPS = {
     "close": lambda mp, fmt: mp.setattr(*SHARD_CLOSE[fmt], _disk_full),
     "fsync": lambda mp, fmt: mp.setattr(os, "fsync", _fails_on(os.fsync, _open_shard)),
     "rename": lambda mp, fmt: mp.setattr(os, "replace", _fails_on(os.replace, _open_shard)),
-    "manifest": lambda mp, fmt: mp.setattr(os, "fsync", _fails_on(os.fsync, lambda n: n.startswith(".manifest.json."))),
+    "manifest": lambda mp, fmt: mp.setattr(os, "fsync", _fails_on(os.fsync, lambda n: n.startswith(".manifest."))),
 }
 
 
