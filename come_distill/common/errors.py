@@ -1,8 +1,9 @@
 """One way for every command to end on bad input: a short message and exit code 2, the traceback on request
-(and on Ctrl-C: one line, exit code 130).
+(and on Ctrl-C: one line, exit code 130); and to warn: ``prog: warning: ...`` on one line, not Python's source
+line of the call that warned.
 
 ``--debug`` on the command line or ``COME_DEBUG=1`` in the environment re-raises the error instead, so
-its traceback is shown.
+its traceback is shown, and keeps Python's warning format (file, line and source).
 """
 
 from __future__ import annotations
@@ -10,9 +11,14 @@ from __future__ import annotations
 import os
 import pickle
 import sys
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 
-__all__ = ["DEBUG_ENV", "DEBUG_FLAG", "EXPECTED_ERRORS", "INTERRUPTED", "UsageError", "debug_requested", "run_command"]
+__all__ = [
+    "DEBUG_ENV", "DEBUG_FLAG", "EXPECTED_ERRORS", "INTERRUPTED", "UsageError", "command_warnings", "debug_requested",
+    "run_command",
+]
 
 DEBUG_ENV = "COME_DEBUG"
 DEBUG_FLAG = "--debug"
@@ -46,6 +52,21 @@ def _message(err: BaseException) -> str:
     return str(text).strip() or type(err).__name__
 
 
+@contextmanager
+def command_warnings(prog: str) -> Iterator[None]:
+    """Warnings shown as ``prog: warning: message`` while it lasts; a category other than the two meant for users
+    (UserWarning and its kin, FutureWarning) named first."""
+    def one_line(message, category, filename, lineno, line=None) -> str:
+        kind = "" if issubclass(category, (UserWarning, FutureWarning)) else f"{category.__name__}: "
+        return f"{prog}: warning: {kind}{message}\n"
+
+    saved, warnings.formatwarning = warnings.formatwarning, one_line
+    try:
+        yield
+    finally:
+        warnings.formatwarning = saved
+
+
 def run_command(
     prog: str,
     body: Callable[[list[str]], int | None],
@@ -58,7 +79,10 @@ def run_command(
     debug = debug_requested(args)
     args = [a for a in args if a != DEBUG_FLAG]
     try:
-        return body(args) or 0
+        if debug:
+            return body(args) or 0
+        with command_warnings(prog):
+            return body(args) or 0
     except expected as err:
         if debug:
             raise

@@ -6,8 +6,8 @@ centre-cropped, as come-cache does, and the command says which size it used. The
 the predictor's layer and its confidence, the predictor scores the features, and both merge masks come from
 `merge.rule.merge_mask` over the whole segment, as the metric computes them. One PNG per frame: the frame, the
 predictor's and the teacher's masks at each ratio (`--no-teacher` leaves the teacher's out) and the teacher's
-confidence map. masks.csv has a row per frame: the IoU of the two masks on that frame (`iou@P`) and on its
-whole segment (`segment_iou@P`, the metric's). `--out` is never the frames' folder (nor the predictor or teacher).
+confidence map. masks.csv has a row per frame: the IoU of the two masks on that frame (`iou_p50` for p = 0.5, as
+every metric is named) and on its whole segment (`segment_iou_p50`, the metric's). `--out` is never the frames' folder (nor the predictor or teacher).
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ from come_distill.common import cli
 from come_distill.common.devices import resolve_device
 from come_distill.common.errors import UsageError, run_command
 from come_distill.common.paths import check_output, distinct
+from come_distill.evaluation.metrics import iou_key
 from come_distill.evaluation.pictures import labelled_panels, overlay_mask
 from come_distill.merge.rule import activate, expand_mask_to_patches, iou, merge_mask
 from come_distill.predictor.io import load_predictor
@@ -197,8 +198,8 @@ def _main(argv: list[str]) -> int:
             for i, (path, name, picture) in enumerate(zip(chunk, chunk_names, drawn.pictures)):
                 Image.fromarray(picture).save(settings.out / name)
                 row = {"frame": path.name, "picture": name, "segment": start // length}
-                row |= {f"iou@{p:g}": f"{drawn.frame_iou[p][i]:.4f}" for p in settings.ratios}
-                row |= {f"segment_iou@{p:g}": f"{drawn.segment_iou[p]:.4f}" for p in settings.ratios}
+                row |= {iou_key(p): f"{drawn.frame_iou[p][i]:.4f}" for p in settings.ratios}
+                row |= {f"segment_{iou_key(p)}": f"{drawn.segment_iou[p]:.4f}" for p in settings.ratios}
                 rows.append(row)
             progress.advance(task, len(chunk))
     with (settings.out / "masks.csv").open("w", newline="") as f:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import pytest
 
 from come_distill.common.errors import DEBUG_ENV, INTERRUPTED, run_command
@@ -39,3 +42,26 @@ def test_bugs_keep_their_traceback_and_ctrl_c_is_one_line(capsys):
         run_command("prog", fails(TypeError("a bug")), [])
     assert run_command("prog", fails(KeyboardInterrupt()), []) == INTERRUPTED == 130
     assert capsys.readouterr().err == "prog: interrupted\n"
+
+
+WARNS = """
+import sys, warnings
+from come_distill.common.errors import run_command
+def body(argv):
+    warnings.warn("the predictor records no teacher")
+    warnings.warn("--p is deprecated: write --ratios", FutureWarning)
+    warnings.warn("a library's own", RuntimeWarning)
+raise SystemExit(run_command("prog", body, sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("debug", [False, True])
+def test_warnings_are_one_line_named_after_the_command_and_python_s_on_debug(debug):
+    shown = subprocess.run([sys.executable, "-c", WARNS, *(["--debug"] if debug else [])], capture_output=True,
+                           text=True, check=True).stderr.splitlines()
+    if not debug:
+        assert shown == ["prog: warning: the predictor records no teacher",
+                         "prog: warning: --p is deprecated: write --ratios",
+                         "prog: warning: RuntimeWarning: a library's own"]
+    else:  # Python's own format: where it was raised, and the source line
+        assert shown[0] == "<string>:5: UserWarning: the predictor records no teacher" and len(shown) == 3

@@ -54,7 +54,7 @@ def test_a_png_per_frame_with_the_masks_of_the_metric_rule(tmp_path, setup, caps
         conf = pool_per_patch(run.confidence["depth"], 14)
         masks = merge_mask(scores, 0.5), merge_mask(conf, 0.5)
         expected = float(iou(*masks)[0])
-        assert {float(r["segment_iou@0.5"]) for r in rows if r["segment"] == str(segment)} == {round(expected, 4)}
+        assert {float(r["segment_iou_p50"]) for r in rows if r["segment"] == str(segment)} == {round(expected, 4)}
         shown = (images.permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy()
         drawn = expand_mask_to_patches(masks[0], (8, 8))[0]
         for i, frame in enumerate(chunk):

@@ -44,15 +44,15 @@ def test_several_ratios_a_panel_pair_and_two_columns_each_and_the_size_in_words(
     assert ("frames (3 of 250x333, HxW) scaled to cover 56x84 (the predictor's training size) keeping their aspect "
             "ratio and centre-cropped, as come-cache does") in said
     table = rows(out)
-    assert list(table[0]) == ["frame", "picture", "segment", "iou@0.3", "iou@0.6", "segment_iou@0.3",
-                              "segment_iou@0.6"]
-    assert len({r["segment_iou@0.3"] for r in table}) == 1  # one segment, one value; the frames' are their own
+    assert list(table[0]) == ["frame", "picture", "segment", "iou_p30", "iou_p60", "segment_iou_p30",
+                              "segment_iou_p60"]
+    assert len({r["segment_iou_p30"] for r in table}) == 1  # one segment, one value; the frames' are their own
     picture = np.asarray(Image.open(out / "f0.png").convert("RGB"))
     assert picture.shape == (H + LABEL_HEIGHT, 6 * W + 5 * 4, 3)  # frame, (predictor, teacher) x 2, confidence
     one = root / "one"
     assert main([*args, "--out", str(one), "--ratios", "0.3"]) == 0
-    assert [{k: r[k] for k in ("frame", "iou@0.3", "segment_iou@0.3")} for r in table] == [
-        {k: r[k] for k in ("frame", "iou@0.3", "segment_iou@0.3")} for r in rows(one)]
+    assert [{k: r[k] for k in ("frame", "iou_p30", "segment_iou_p30")} for r in table] == [
+        {k: r[k] for k in ("frame", "iou_p30", "segment_iou_p30")} for r in rows(one)]
 
 
 def test_the_old_spellings_give_what_the_new_ones_give(inputs, capsys):

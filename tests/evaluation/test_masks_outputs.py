@@ -74,15 +74,15 @@ def patches(mask: torch.Tensor) -> torch.Tensor:
 def test_masks_csv_holds_each_frames_and_its_segments_iou_at_the_asked_ratio_and_group(run):
     folder, out, predictor = run
     rows = list(csv.DictReader((out / "masks.csv").open()))
-    assert list(rows[0]) == ["frame", "picture", "segment", "iou@0.3", "segment_iou@0.3"]
+    assert list(rows[0]) == ["frame", "picture", "segment", "iou_p30", "segment_iou_p30"]
     assert [(r["frame"], r["picture"], r["segment"]) for r in rows] == [
         (f"f{i:02d}.png", f"f{i:02d}.png", str(i // LENGTH)) for i in range(5)]
     segments = [(value, frames) for *_, value, frames in expected_segments(folder, predictor)]
     ious = [value for value, _ in segments]
     per_frame = [value for _, frames in segments for value in frames]
     assert len(set(ious)) > 1 and per_frame != [ious[i // LENGTH] for i in range(5)]  # a frame's own, not its segment's
-    assert [float(r["segment_iou@0.3"]) for r in rows] == [round(ious[i // LENGTH], 4) for i in range(5)]
-    assert [float(r["iou@0.3"]) for r in rows] == [round(value, 4) for value in per_frame]
+    assert [float(r["segment_iou_p30"]) for r in rows] == [round(ious[i // LENGTH], 4) for i in range(5)]
+    assert [float(r["iou_p30"]) for r in rows] == [round(value, 4) for value in per_frame]
 
 
 def test_every_panel_of_every_picture_shows_what_it_names(run):

@@ -45,5 +45,5 @@ def test_a_roughness_predictor_is_compared_with_the_roughness_masks(tmp_path):
     masks = reference_mask(scores, P, GROUP), reference_mask(roughness(dense.depth, 14), P, GROUP)
     confidence_mask = reference_mask(torch.nn.functional.avg_pool2d(dense.confidence, 14), P, GROUP)
     rows = list(csv.DictReader((out / "masks.csv").open()))
-    assert float(rows[0]["segment_iou@0.5"]) == round(iou_by_definition(*masks), 4)
+    assert float(rows[0]["segment_iou_p50"]) == round(iou_by_definition(*masks), 4)
     assert not torch.equal(masks[1], confidence_mask)  # the two targets merge other groups here
