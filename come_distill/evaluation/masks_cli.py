@@ -7,7 +7,8 @@ the predictor's layer and its confidence, the predictor scores the features, and
 `merge.rule.merge_mask` over the whole segment, as the metric computes them. One PNG per frame: the frame, the
 predictor's and the teacher's masks at each ratio (`--no-teacher` leaves the teacher's out) and the teacher's
 confidence map. masks.csv has a row per frame: the IoU of the two masks on that frame (`iou_p50` for p = 0.5, as
-every metric is named) and on its whole segment (`segment_iou_p50`, the metric's). `--out` is never the frames' folder (nor the predictor or teacher).
+every metric is named) and on its whole segment (`segment_iou_p50`, the metric's). `--out` is never the frames'
+folder (nor the predictor or teacher).
 """
 
 from __future__ import annotations

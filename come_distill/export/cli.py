@@ -10,13 +10,14 @@ import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
+from come_distill.cache.targets import DEFAULT_TARGET, build_teacher
 from come_distill.common.configs import resolve_predictor
 from come_distill.common.errors import run_command
 from come_distill.common.paths import check_output
 from come_distill.export.deploy import DEPLOY_NAMES, ONNX_OPSET, export_deployable
 from come_distill.predictor.io import HUB_FILES, load_predictor, save_pretrained, save_safetensors
 from come_distill.predictor.model import COME_FILES, ConfidencePredictor, check_finite
-from come_distill.predictor.record import PredictorRecord
+from come_distill.predictor.record import PredictorRecord, with_teacher
 
 __all__ = ["FORMATS", "SAFETENSORS_NAME", "WRITES", "export", "main"]
 
@@ -68,12 +69,22 @@ def _main(argv: list[str]) -> int:
     parser.add_argument("--format", choices=FORMATS, default="come", help="output format (default come; see below)")
     parser.add_argument("--out", type=Path, required=True, help="output directory")
     parser.add_argument("--iou-table", type=Path, help="hub: a Markdown IoU table for the model card (results.md)")
+    parser.add_argument("--teacher", help="the teacher preset the predictor was trained on (vggt, ...), recorded into "
+                        "the export where the input records none (the released Co-Me checkpoints, older exports); "
+                        "refused where it records another. The teacher is built to take its identity")
+    parser.add_argument("--teacher-checkpoint", help="--teacher's weights: a file, a folder or a Hub id[@revision] "
+                        "(default: the preset's)")
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     args = parser.parse_args(argv)
     checkpoint = resolve_predictor(args.checkpoint)
     inputs = {"checkpoint": checkpoint, "--iou-table": args.iou_table}
     check_output(args.out, "--out", inputs, shallow=inputs, nested=inputs, writes=WRITES[args.format])
     model, record = load_predictor(checkpoint)
+    if args.teacher:
+        teacher = build_teacher(args.teacher, args.teacher_checkpoint, [record.target or DEFAULT_TARGET])
+        record = with_teacher(record, teacher, str(args.checkpoint))
+    elif args.teacher_checkpoint:
+        parser.error("--teacher-checkpoint needs --teacher")
     table = args.iou_table.read_text().strip() if args.iou_table else None
     print(export(model, record, args.format, args.out, table))
     return 0

@@ -27,7 +27,7 @@ if TYPE_CHECKING:  # only their types: the record is read by stages that need ne
 
 __all__ = [
     "FIELD_LABELS", "INFO_KEYS", "TEACHER_FIELDS", "Comparison", "PredictorRecord", "Provenance", "cache_identity",
-    "check_match", "check_teacher", "compare", "config_identity", "seeded_identity",
+    "check_match", "check_teacher", "compare", "config_identity", "seeded_identity", "with_teacher",
 ]
 
 INFO_KEYS = ("layer", "loss", "target", "image_size", "segment_length", "lr", "weight_decay", "max_steps",
@@ -263,3 +263,18 @@ def check_teacher(record: PredictorRecord, teacher: Teacher, predictor: str, fla
         context=f"the predictor {predictor} with the teacher {teacher.name}", names=("predictor", "teacher"), fix=f"pass the teacher it was trained on (--model, --checkpoint){hint}",
         allow=flag if allow else None,
     )
+
+
+def with_teacher(record: PredictorRecord, teacher: Teacher, predictor: str) -> PredictorRecord:
+    """``record`` with the fields of ``teacher``'s provenance it does not record filled in: for a file written
+    without them (the released Co-Me checkpoints, older exports), whose teacher its user knows. Refused where the
+    record names another teacher, network config, weights or feature width: nothing is overwritten."""
+    actual = PredictorRecord(Provenance.of_teacher(teacher), feature_dim=teacher.feature_dim)
+    found = compare(record, actual, (*TEACHER_FIELDS, "feature_dim"))
+    if found.differ:
+        raise UsageError(f"the predictor {predictor} records another teacher than {teacher.name} "
+                         f"({'; '.join(found.describe(('predictor', 'teacher')))}); nothing was written")
+    known = Provenance.of_teacher(teacher).to_json()
+    filled = {k: v for k, v in record.provenance.to_json().items() if v is not None}
+    return dataclasses.replace(record, provenance=Provenance(**{**known, **filled}),
+                               feature_dim=record.feature_dim or teacher.feature_dim)
