@@ -788,6 +788,16 @@ MUTANTS = (
            '    write_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\\n", sync=True)\n    path.chmod(0o600)',
            ("tests/cache/test_cache_io.py::test_round_trip_keeps_every_field",),
            "manifest.json is 0600 where its shards are 0644: a cache shared on a server is unreadable to the group"),
+    Mutant("export-teacher-overwrites-the-record", "come_distill/predictor/record.py",
+           "found = compare(record, actual, (*TEACHER_FIELDS, \"feature_dim\"))\n    if found.differ:",
+           "found = compare(record, actual, (*TEACHER_FIELDS, \"feature_dim\"))\n    if False:",
+           ("tests/export/test_export_teacher.py",),
+           "come-export --teacher writes another teacher over the one a file records"),
+    Mutant("command-warnings-with-python-s-source-line", "come_distill/common/errors.py",
+           "        with command_warnings(prog):\n            return body(args) or 0",
+           "        return body(args) or 0",
+           ("tests/common/test_hostile_cli_errors.py",),
+           "a command's warnings show Python's file, line and source of the call that warned"),
 )
 
 
