@@ -798,6 +798,11 @@ MUTANTS = (
            "        return body(args) or 0",
            ("tests/common/test_hostile_cli_errors.py",),
            "a command's warnings show Python's file, line and source of the call that warned"),
+    Mutant("sweep-evaluate-reads-runs-where-they-were-recorded", "come_distill/sweep/cli.py",
+           'runs = [replace(run, dir=args.sweep / "runs" / run.name) for run in recorded]',
+           "runs = recorded",
+           ("tests/sweep/test_sweep_elsewhere.py",),
+           "come-sweep evaluate from another folder than the sweep ran in finds none of its runs"),
 )
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
+from dataclasses import replace
 import shlex
 import sys
 from pathlib import Path
@@ -206,13 +206,16 @@ def _evaluate(argv: list[str]) -> int:
     new = [list(g) for g in args.group or ()]
     spec["eval_groups"] = [list(g) for g in dict.fromkeys(map(tuple, [*spec["eval_groups"], *new]))]
     spec["ratios"] = args.ratios or spec["ratios"]
-    runs = [Run.from_json(run) for run in saved["runs"]]
+    recorded = [Run.from_json(run) for run in saved["runs"]]
+    for run in recorded:  # names read from a file, and folders to read and write
+        inside(args.sweep / "runs", run.name, "run folder", path, nested=True)
+    # sweep.json's folders are relative to where the sweep ran: each run is read under the sweep given here
+    runs = [replace(run, dir=args.sweep / "runs" / run.name) for run in recorded]
     check_out(args.sweep, runs)
     path.write_text(json.dumps(saved, indent=1))
     outcomes, caches = [], CacheIdentities()
-    for run in runs:
-        inside(args.sweep, os.path.relpath(run.dir, args.sweep), "run folder", path, nested=True)  # read, written
-        result = read_result(run.dir)
+    for run, before in zip(runs, recorded):
+        result = read_result(run.dir, before.dir)
         stale = None if result is None else stale_reason(run, result, caches)
         if result is None or stale is not None:  # a stale run's numbers are not those of its settings: not reported
             message = "not finished" if result is None else f"{stale[1]}; re-run the sweep (come-sweep run)"

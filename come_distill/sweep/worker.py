@@ -31,9 +31,13 @@ CACHE_KEY = "training_cache"
 """result.json's key of the identity of the cache the run trained on (`predictor.record.cache_identity`)."""
 
 
-def read_result(run_dir: Path) -> dict[str, Any] | None:
+def read_result(run_dir: Path, recorded: Path | None = None) -> dict[str, Any] | None:
     """A finished run's result.json, or None when the run has not finished; metrics named the old way (`iou@0.5`)
-    in today's spelling (`iou_p50`), so a sweep finished before the rename aggregates with new runs."""
+    in today's spelling (`iou_p50`), so a sweep finished before the rename aggregates with new runs.
+
+    ``recorded``: the run's folder as sweep.json names it, for a sweep read from another working folder than the
+    one it ran in (`come-sweep evaluate`): result.json's checkpoint path, written from there, is moved under
+    ``run_dir``."""
     path = run_dir / RESULT
     if not path.is_file():
         return None
@@ -41,6 +45,8 @@ def read_result(run_dir: Path) -> dict[str, Any] | None:
     if isinstance(result.get("metrics"), dict):
         result["metrics"] = current_names(result["metrics"])
     checkpoint = result.get("best_checkpoint")  # a path read from a file: a run's checkpoint lies in its folder
+    if recorded is not None and isinstance(checkpoint, str):  # written from the folder the sweep ran in
+        checkpoint = result["best_checkpoint"] = os.path.join(run_dir, os.path.relpath(checkpoint, recorded))
     inside(run_dir, os.path.relpath(checkpoint, run_dir) if isinstance(checkpoint, str) else checkpoint,
            "best_checkpoint", path, nested=True)
     return result

@@ -42,14 +42,21 @@ def test_inside_refuses_a_link_out_of_its_folder(tmp_path):
 
 
 
-def test_sweep_evaluate_refuses_a_run_folder_outside_its_sweep(tmp_path, capsys):
+@pytest.mark.parametrize("name, folder", [("../victim", "sweep/runs/seed=0"), ("seed=0", "victim")])
+def test_sweep_evaluate_reads_and_writes_only_inside_its_sweep(tmp_path, capsys, name, folder):
+    """A run name out of the sweep is refused; a recorded folder elsewhere is not followed (a run's folder is
+    the sweep's runs/NAME, wherever the sweep ran: sweep.json's folders are relative to that place)."""
     sweep, victim = tmp_path / "sweep", tmp_path / "victim"
     sweep.mkdir()
     victim.mkdir()
-    run = {"name": "seed=0", "variant": "", "values": {}, "seed": 0, "args": [], "dir": str(victim)}
+    (victim / "result.json").write_text(json.dumps({"best_checkpoint": str(victim / "x.ckpt")}))
+    run = {"name": name, "variant": "", "values": {}, "seed": 0, "args": [], "dir": str(tmp_path / folder)}
     spec = {"grid": {}, "seeds": [0], "eval_groups": [], "ratios": None}
     (sweep / "sweep.json").write_text(json.dumps({"spec": spec, "runs": [run]}))
-    assert come_sweep(["evaluate", "--sweep", str(sweep), "--group", "2x2"]) == 2
-    err = capsys.readouterr().err
-    assert "run folder" in err and "'..' part" in err
-    assert os.listdir(victim) == []
+    code = come_sweep(["evaluate", "--sweep", str(sweep), "--group", "2x2"])
+    out, err = capsys.readouterr()
+    if name.startswith(".."):
+        assert code == 2 and "run folder" in err and "'..' part" in err
+    else:
+        assert code == 1 and f"FAILED seed=0: not finished (log: {sweep}/runs/seed=0/log.txt)" in out
+    assert os.listdir(victim) == ["result.json"]
