@@ -197,7 +197,10 @@ def plot_iou_vs_value(
         panel.set(title=f"group {group}", xlabel=key, ylim=(0.0, 1.05))
         panel.ax.grid(alpha=0.3)
     panels[0].set(ylabel="merge-mask IoU with the teacher (test)")
-    axes[0][-1].legend(loc="center left", bbox_to_anchor=(1.02, 0.5), fontsize="small")
+    handles, labels = axes[0][-1].get_legend_handles_labels()
+    order = sorted(range(len(labels)), key=lambda i: labels[i].startswith("random scores"))  # the variant's first
+    axes[0][-1].legend([handles[i] for i in order], [labels[i] for i in order], loc="center left",
+                       bbox_to_anchor=(1.02, 0.5), fontsize="small")
     caption = bars_caption(overs)
     fig.supxlabel(caption, fontsize="small")
     _save(fig, panels, path, title, bars=caption)
