@@ -186,7 +186,8 @@ def _run(argv: list[str]) -> int:
     todo, finished = plan(runs)
     print(f"{len(runs)} runs: {len(finished)} finished before (skipped), {len(todo)} to run, {args.jobs} at a time")
     out.mkdir(parents=True, exist_ok=True)
-    saved = {"grid": spec.grid, "seeds": spec.seeds, "eval_groups": spec.eval_groups, "ratios": spec.ratios}
+    saved = {"grid": spec.grid, "seeds": spec.seeds, "eval_groups": spec.eval_groups, "ratios": spec.ratios,
+             "downstream": args.downstream}
     (out / SWEEP_FILE).write_text(json.dumps({"spec": saved, "runs": [r.to_json() for r in runs]}, indent=1))
     outcomes = {o.run.name: o for o in [*finished, *execute(todo, args.jobs)]}
     return report_sweep(out, saved, [outcomes[run.name] for run in runs], args.downstream)
@@ -206,6 +207,7 @@ def _evaluate(argv: list[str]) -> int:
     new = [list(g) for g in args.group or ()]
     spec["eval_groups"] = [list(g) for g in dict.fromkeys(map(tuple, [*spec["eval_groups"], *new]))]
     spec["ratios"] = args.ratios or spec["ratios"]
+    spec["downstream"] = args.downstream or spec.get("downstream", False)  # once measured, kept in every report
     recorded = [Run.from_json(run) for run in saved["runs"]]
     for run in recorded:  # names read from a file, and folders to read and write
         inside(args.sweep / "runs", run.name, "run folder", path, nested=True)
@@ -222,7 +224,7 @@ def _evaluate(argv: list[str]) -> int:
             outcomes.append(Outcome(run, "failed", None, run.dir / LOG, message))
         else:
             outcomes.append(Outcome(run, "skipped", result, run.dir / LOG))
-    return report_sweep(args.sweep, spec, outcomes, args.downstream)
+    return report_sweep(args.sweep, spec, outcomes, spec["downstream"])
 
 
 def _baselines(argv: list[str]) -> int:

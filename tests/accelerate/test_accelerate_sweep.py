@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shutil
 from pathlib import Path
 
 import pytest
@@ -99,3 +100,22 @@ def test_summary_and_figure(sweep: tuple[Path, list[Outcome], list]) -> None:
     references = [r["label"] for r in panel["references"]]
     assert len(references) == len(downstream.BASELINES)
     assert any(r.startswith("baseline: best bound: smoothness_oracle") for r in references)
+
+
+def test_evaluate_keeps_the_downstream_section_of_a_sweep_measured_downstream(sweep, tmp_path) -> None:
+    """`come-sweep evaluate --group ...` without --downstream on a sweep that has it keeps the section (its
+    measurements are kept per checkpoint): a new group size does not cost the depth report."""
+    out, outcomes, _ = sweep
+    moved = tmp_path / "sweep"
+    shutil.copytree(out, moved)
+    for outcome in outcomes:
+        run_dir = moved / "runs" / outcome.run.name
+        checkpoint = str(shutil.copy(outcome.result["best_checkpoint"], run_dir / "best.safetensors"))
+        (run_dir / "result.json").write_text(json.dumps({**outcome.result, "best_checkpoint": checkpoint}))
+    spec = {"grid": {"model.latent_dim": ["trained", "untrained"]}, "seeds": [0], "eval_groups": [],
+            "ratios": [0.5], "downstream": True}
+    (moved / "sweep.json").write_text(json.dumps({"spec": spec, "runs": [o.run.to_json() for o in outcomes]}))
+    assert cli.main(["evaluate", "--sweep", str(moved), "--group", "2x2"]) == 0
+    text = (moved / "summary.md").read_text()
+    assert "## group 2x2" in text and "## downstream: the merged teacher at p = 0.5, 3x3 groups" in text
+    assert json.loads((moved / "sweep.json").read_text())["spec"]["downstream"] is True
