@@ -20,7 +20,7 @@ from typing import Any
 from come_distill.accelerate.depth import GROUP_KINDS, METRICS, PIXEL_SETS
 from come_distill.common.files import write_atomic
 from come_distill.evaluation.scorers import scorer_entry
-from come_distill.evaluation.statistics import t_975
+from come_distill.evaluation.statistics import half_width
 from come_distill.evaluation.tables import markdown_table, mean_pm
 
 __all__ = [
@@ -98,15 +98,15 @@ _HEAD = ("scorer", "p", "group", *SETTING_KEYS, "segments", "merged_share", "tok
 def mean_ci(values: Iterable[float]) -> tuple[float, float]:
     """Mean and 95% half-width of the finite values; NaN where there are none (half-width: fewer than two).
 
-    The interval is the project's one (`evaluation.statistics`): Student t, t_{0.975, n-1} x sample std / sqrt(n), not
-    clipped (a depth error has no upper bound).
+    The interval is the project's one (`evaluation.statistics.half_width`: Student t over the values), not clipped (a
+    depth error has no upper bound).
     """
     finite = [v for v in values if math.isfinite(v)]
     if not finite:
         return math.nan, math.nan
     if len(finite) == 1:
         return finite[0], math.nan
-    return statistics.fmean(finite), t_975(len(finite) - 1) * statistics.stdev(finite) / math.sqrt(len(finite))
+    return statistics.fmean(finite), half_width(statistics.stdev(finite), len(finite))
 
 
 def aggregate(

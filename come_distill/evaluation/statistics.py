@@ -26,6 +26,12 @@ def t_975(df: int) -> float:
     return float(stats.t.ppf(0.975, df))
 
 
+def half_width(std: float | Tensor, n: int) -> float | Tensor:
+    """The 95% half-width of a mean of ``n`` (two or more) values of sample standard deviation ``std``:
+    t_{0.975, n-1} · std / √n, unclipped (a float or elementwise over a tensor of deviations)."""
+    return t_975(n - 1) * std / math.sqrt(n)
+
+
 def t_interval(values: Tensor, bounds: tuple[float, float] = UNIT_RANGE) -> tuple[Tensor, Tensor, Tensor]:
     """Mean over dim 0 and its 95% interval, mean ± t_{0.975, n-1} · s / √n (sample s), clipped to `bounds`.
 
@@ -35,6 +41,6 @@ def t_interval(values: Tensor, bounds: tuple[float, float] = UNIT_RANGE) -> tupl
         raise ValueError("an interval needs at least one value")
     n = values.shape[0]
     mean = values.mean(dim=0)
-    half = t_975(n - 1) * values.std(dim=0) / math.sqrt(n) if n > 1 else torch.zeros_like(mean)
+    half = half_width(values.std(dim=0), n) if n > 1 else torch.zeros_like(mean)
     low, high = bounds
     return mean, (mean - half).clamp(low, high), (mean + half).clamp(low, high)
