@@ -803,6 +803,11 @@ MUTANTS = (
            "runs = recorded",
            ("tests/sweep/test_sweep_elsewhere.py",),
            "come-sweep evaluate from another folder than the sweep ran in finds none of its runs"),
+    Mutant("lightning-noise-for-callers-with-args", "come_distill/training/cli.py",
+           '            warnings.filterwarnings("ignore", message="LightningCLI\'s args parameter is intended")\n',
+           "",
+           ("tests/training/test_hostile_training.py::test_a_caller_with_its_own_argv_gets_no_lightning_noise",),
+           "come-quickstart and every sweep worker print LightningCLI's warning about args and sys.argv"),
 )
 
 

@@ -268,15 +268,21 @@ def come_train(args: list[str] | None = None, cli_class: type[DistillCLI] = Dist
     args = None if args is None else resolve_config_args(args)  # `--config vggt`: a shipped config by name
     by_class = names_data_class(args)
     try:
-        return cli_class(
-            DistillModule,
-            L.LightningDataModule if by_class else CacheDataModule,
-            subclass_mode_data=by_class,
-            seed_everything_default=0,
-            save_config_callback=RunConfig,
-            save_config_kwargs={"overwrite": True},
-            args=args,
-        )
+        with warnings.catch_warnings():
+            # sys.argv stays as it is (DDP starts the other ranks by running it again), so a caller that passes
+            # `args` (come-train, come-quickstart, a sweep's worker) gets LightningCLI's warning that both are set
+            warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
+            # Lightning's own use of torch's deprecated LeafSpec: nothing a user of these commands can act on
+            warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
+            return cli_class(
+                DistillModule,
+                L.LightningDataModule if by_class else CacheDataModule,
+                subclass_mode_data=by_class,
+                seed_everything_default=0,
+                save_config_callback=RunConfig,
+                save_config_kwargs={"overwrite": True},
+                args=args,
+            )
     except SIGTERMException:  # Lightning's, a SystemExit of status 0: a caller would take the run for finished
         print("come-train: ended by SIGTERM; the checkpoint folder's last.ckpt holds the last step saved: resume with "
               "`come-train fit ... --ckpt_path last`", file=sys.stderr)
@@ -294,12 +300,8 @@ def main(args: list[str] | None = None) -> int:
     Besides the shared ones, a KeyError (an unknown registry name such as a loss) and Lightning's
     MisconfigurationException (e.g. `--trainer.accelerator gpu` without a GPU) are bad input here.
     """
-    # sys.argv stays as it is: DDP starts the other ranks by running it again. LightningCLI's warning about
-    # args given while sys.argv holds some is for callers from Python; here they are the same.
     args = sys.argv[1:] if args is None else args
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
-        return run_command("come-train", _run, args, expected=(*EXPECTED_ERRORS, KeyError, MisconfigurationException))
+    return run_command("come-train", _run, args, expected=(*EXPECTED_ERRORS, KeyError, MisconfigurationException))
 
 
 if __name__ == "__main__":

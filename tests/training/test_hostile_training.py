@@ -6,11 +6,13 @@ kill -9 and `--ckpt_path last` across processes: tests/training/test_resume_book
 from __future__ import annotations
 
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
 import torch
 
+from come_distill.training.cli import come_train as train_with_args  # the function, not the entry point
 from come_distill.training.cli import main as come_train
 
 from synthetic_cache import make_cache
@@ -147,3 +149,15 @@ def test_the_command_prints_two_lines_and_exit_2_and_the_traceback_on_request(ca
     monkeypatch.setenv("COME_DEBUG", "1")
     with pytest.raises(ValueError, match="model.lr must be"):
         come_train()
+
+
+def test_a_caller_with_its_own_argv_gets_no_lightning_noise(cache, tmp_path, monkeypatch):
+    """come-quickstart and a sweep's worker call come-train's parser with their own sys.argv: neither LightningCLI's
+    warning that both are given nor Lightning's own torch deprecation reaches their users."""
+    monkeypatch.setattr(sys, "argv", ["come-quickstart", "--out", "qs", "--envs", "1"])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        train_with_args(["fit", "--data.cache_dir", str(cache), *COMMON, "--trainer.max_steps", "2",
+                         "--trainer.logger", "false", "--trainer.default_root_dir", str(tmp_path)])
+    said = [str(w.message) for w in caught]
+    assert not [m for m in said if "LightningCLI's args parameter" in m or "LeafSpec" in m], said
