@@ -21,9 +21,13 @@ from come_distill.sources.segments import plan_segments
 __all__ = ["build_with_progress", "main", "print_plan", "report"]
 
 
+class _Parser(cli.TwoLineErrors, ArgumentParser):
+    """jsonargparse's parser (for --config) with the commands' two-line refusals."""
+
+
 def _parser() -> ArgumentParser:
     """`come-cache`'s flags: its own, then one per `BuildConfig` field (its dest, default and help from there)."""
-    p = ArgumentParser(
+    p = _Parser(
         prog="come-cache", formatter_class=HelpFormatter,
         description="Run a frozen teacher over image sequences once and cache mid-layer patch features "
         "and patch-pooled confidence for distillation (schema come-cache/1).",

@@ -21,13 +21,13 @@ import os
 import re
 import warnings
 from collections.abc import Callable, Iterable, Sequence
-from typing import Any, TypeVar
+from typing import Any, NoReturn, TypeVar
 
 from come_distill.common.errors import DEBUG_ENV, DEBUG_FLAG, UsageError
 from come_distill.common.values import check_ratio
 
 __all__ = [
-    "REMOVED_IN", "BadValue", "add_debug", "add_flags", "count", "device", "field_default", "flag", "flag_field",
+    "REMOVED_IN", "BadValue", "CommandParser", "TwoLineErrors", "add_debug", "add_flags", "count", "device", "field_default", "flag", "flag_field",
     "flag_name", "format_group", "format_image_size", "group", "groups", "image_size", "layer", "layers", "layout",
     "on_off", "parse_group", "parse_image_size", "parse_ratio", "parse_seed", "ratios", "renamed", "seed", "seeds",
     "settings_from", "unique", "upgrade_argv",
@@ -203,12 +203,28 @@ def add_debug(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(DEBUG_FLAG, action="store_true", help=f"show the traceback of an error (also {DEBUG_ENV}=1)")
 
 
+class TwoLineErrors:
+    """A parser whose refusals end as every other error of a command does (`common.errors.run_command`): two lines
+    on stderr, exit 2, without argparse's usage block (``--help`` shows that). Mixed into argparse's and
+    jsonargparse's ``ArgumentParser``."""
+
+    prog: str
+
+    def error(self, message: str, *args: Any, **kwargs: Any) -> NoReturn:
+        raise UsageError(f"{message} ({self.prog} --help lists the flags)")
+
+
+class CommandParser(TwoLineErrors, argparse.ArgumentParser):
+    """argparse's parser with :class:`TwoLineErrors`: every come-* command's but come-cache's (jsonargparse, for
+    ``--config``) and come-train's (LightningCLI)."""
+
+
 def command_parser(prog: str, doc: str, settings: type) -> argparse.ArgumentParser:
     """A command's parser made from its settings: ``doc``'s first paragraph as the description and the rest as the
     epilog (as written), one flag per field of the dataclass ``settings`` (`add_flags`), and --debug."""
     summary, details = doc.split("\n\n", 1)
-    parser = argparse.ArgumentParser(prog=prog, description=summary, epilog=details,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = CommandParser(prog=prog, description=summary, epilog=details,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
     add_flags(parser, settings)
     add_debug(parser)
     return parser

@@ -10,7 +10,7 @@ from rich.console import Console
 
 from come_distill.cache.builder import BuildConfig
 from come_distill.cache.progress import build_with_progress, report
-from come_distill.common.cli import count
+from come_distill.common.cli import CommandParser, count
 from come_distill.common.configs import resolve_config
 from come_distill.common.errors import DEBUG_FLAG, UsageError, run_command
 from come_distill.common.files import write_atomic
@@ -54,7 +54,7 @@ def claim(out: Path) -> None:
 
 def _main(argv: list[str]) -> int:
     """Run the whole pipeline on the embedded default; every stage resumes if run again."""
-    p = argparse.ArgumentParser(prog="come-quickstart", description=__doc__)
+    p = CommandParser(prog="come-quickstart", description=__doc__)
     p.add_argument("--out", type=Path, default=Path("quickstart"), help="working directory (default quickstart/)")
     p.add_argument("--config", default=DEFAULT_CONFIG,
                    help="come-train config for the CPU run: a YAML path or a shipped config's name (default: tiny)")

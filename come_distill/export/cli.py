@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from come_distill.cache.targets import DEFAULT_TARGET, build_teacher
+from come_distill.common.cli import CommandParser
 from come_distill.common.configs import resolve_predictor
 from come_distill.common.errors import run_command
 from come_distill.common.paths import check_output
@@ -61,9 +62,9 @@ def _main(argv: list[str]) -> int:
     """Parse the arguments, load, export."""
     formats = "\n".join(textwrap.fill(what, 79, initial_indent=f"  {name:<12} ", subsequent_indent=" " * 15)
                         for name, what in FORMATS.items())
-    parser = argparse.ArgumentParser(prog="come-export", description=__doc__,
-                                     epilog=f"formats (--format), each written into --out:\n{formats}",
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = CommandParser(prog="come-export", description=__doc__,
+                           epilog=f"formats (--format), each written into --out:\n{formats}",
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("checkpoint", type=Path, help="Lightning .ckpt, Co-Me directory or its checkpoint.pth, "
                         ".safetensors, Hub folder, or a shipped predictor's name (vggt-tiny-synthetic-l4, ...)")
     parser.add_argument("--format", choices=FORMATS, default="come", help="output format (default come; see below)")

@@ -17,14 +17,14 @@ from dataclasses import replace
 import shlex
 import sys
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 from come_distill.cache.manifest import MANIFEST
 from come_distill.cache.reader import Cache
 from come_distill.common import cli
 from come_distill.common.cli import format_group, parse_group
 from come_distill.common.configs import resolve_config
-from come_distill.common.errors import UsageError, run_command
+from come_distill.common.errors import run_command
 from come_distill.common.paths import check_output, inside
 from come_distill.evaluation.evaluate import evaluate_baselines
 from come_distill.evaluation.tables import format_table
@@ -54,15 +54,10 @@ SWEEP_FILE = "sweep.json"
 """The sweep's plan (spec and runs with their settings), written before any run starts."""
 
 
-class _Parser(argparse.ArgumentParser):
-    """A come-sweep parser whose refusals end as every other error of the command does: two lines, exit 2
-    (`common.errors.run_command`), without the usage block; `--help` shows that."""
-
-    def __init__(self, prog: str, **kwargs: Any) -> None:
-        super().__init__(prog=prog, allow_abbrev=False, **kwargs)
-
-    def error(self, message: str) -> NoReturn:
-        raise UsageError(f"{message} ({self.prog} --help lists the flags)")
+def _parser(prog: str, **kwargs: Any) -> cli.CommandParser:
+    """A come-sweep parser: two-line refusals, and no abbreviated flags (any flag it does not know is an override
+    passed to every run, so `--out` must not be taken for `--output_dir`)."""
+    return cli.CommandParser(prog=prog, allow_abbrev=False, **kwargs)
 
 
 def check_out(out: Path, runs: list[Run]) -> None:
@@ -160,7 +155,7 @@ def report_sweep(out: Path, spec: dict[str, Any], outcomes: list[Outcome], downs
 
 def _run(argv: list[str]) -> int:
     """`come-sweep [run]`: check every grid point, run what is not finished, report."""
-    p = _Parser(
+    p = _parser(
         "come-sweep",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -195,7 +190,7 @@ def _run(argv: list[str]) -> int:
 
 def _evaluate(argv: list[str]) -> int:
     """`come-sweep evaluate`: evaluate a sweep's finished runs at more groups / ratios and rewrite its outputs."""
-    p = _Parser("come-sweep evaluate", description=_evaluate.__doc__)
+    p = _parser("come-sweep evaluate", description=_evaluate.__doc__)
     cli.add_flags(p, EvaluateOptions)
     cli.add_debug(p)
     args = cli.settings_from(EvaluateOptions, p.parse_args(cli.upgrade_argv(argv, EvaluateOptions)))
@@ -229,7 +224,7 @@ def _evaluate(argv: list[str]) -> int:
 
 def _baselines(argv: list[str]) -> int:
     """`come-sweep baselines`: the training-free baselines on one split of a cache."""
-    p = _Parser("come-sweep baselines", description=_baselines.__doc__)
+    p = _parser("come-sweep baselines", description=_baselines.__doc__)
     cli.add_flags(p, BaselinesOptions)
     cli.add_debug(p)
     args = cli.settings_from(BaselinesOptions, p.parse_args(cli.upgrade_argv(argv, BaselinesOptions)))

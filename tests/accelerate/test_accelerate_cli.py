@@ -174,9 +174,8 @@ def test_errors(data: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> No
     narrow = save_safetensors(ConfidencePredictor(96, latent_dim=8), tmp_path / "l9.safetensors", {"layer": 9})
     _fails(capsys, out, ["--predictor", str(narrow), *base], "layer 9 is outside 1..6")
     _fails(capsys, out, base, "needs --predictor")
-    with pytest.raises(SystemExit) as info:  # refused by the parser, where the flag enters
-        cli.main([*good, "--ratios", "1.5", "0.5", "--out", str(out)])
-    assert info.value.code == 2 and "merge ratio '1.5' is not a number in [0, 1]" in capsys.readouterr().err
+    assert cli.main([*good, "--ratios", "1.5", "0.5", "--out", str(out)]) == 2  # refused where the flag enters
+    assert "merge ratio '1.5' is not a number in [0, 1]" in capsys.readouterr().err
     assert not out.exists() or not any(out.iterdir())
 
 

@@ -50,7 +50,5 @@ def test_the_variants_are_different_merged_models(runs) -> None:
 
 
 def test_an_unknown_variant_is_refused_in_two_lines(capsys) -> None:
-    with pytest.raises(SystemExit) as exit_info:
-        cli.main(["--data", ".", "--out", "x", "--variant", "both"])
-    assert exit_info.value.code == 2
+    assert cli.main(["--data", ".", "--out", "x", "--variant", "both"]) == 2
     assert "invalid choice: 'both'" in capsys.readouterr().err

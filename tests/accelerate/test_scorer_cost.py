@@ -78,6 +78,5 @@ def test_a_combined_scorer_without_a_predictor_is_refused(tmp_path: Path, capsys
     code = cli.main(["--data", str(tmp_path / "data"), "--out", str(tmp_path / "o"),
                      "--scorers", "combined:predictor+random"])
     assert code == 2 and "needs --predictor" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as err:
-        cli.main(["--data", str(tmp_path), "--out", str(tmp_path / "o"), "--scorers", "combined:random+nope"])
-    assert err.value.code == 2 and "unknown scorer 'combined:random+nope'" in capsys.readouterr().err
+    assert cli.main(["--data", str(tmp_path), "--out", str(tmp_path / "o"), "--scorers", "combined:random+nope"]) == 2
+    assert "unknown scorer 'combined:random+nope'" in capsys.readouterr().err

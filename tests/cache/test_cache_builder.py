@@ -235,9 +235,8 @@ def test_a_config_file_gives_the_same_cache_as_the_flags_and_a_later_flag_overri
 def test_an_unknown_config_key_is_a_clear_error(tmp_path, capsys):
     config_file = tmp_path / "cache.yaml"
     config_file.write_text("layers: [4]\nshard_size_typo: 1GB\n")
-    with pytest.raises(SystemExit) as exit_info:
-        come_cache(["--config", str(config_file), "--data", "d", "--out", str(tmp_path / "never")])
-    assert exit_info.value.code == 2 and "shard_size_typo" in capsys.readouterr().err
+    assert come_cache(["--config", str(config_file), "--data", "d", "--out", str(tmp_path / "never")]) == 2
+    assert "shard_size_typo" in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
 
 

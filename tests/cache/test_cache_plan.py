@@ -63,8 +63,7 @@ def test_short_space_stops_the_build_unless_told_to_go_on(dataset, tmp_path, cap
 
 
 def test_a_url_out_without_a_stage_is_refused_with_how_to_upload(dataset, capsys):
-    with pytest.raises(SystemExit):
-        come_cache(["--data", str(dataset), "--out", "s3://bucket/cache", *ARGS])
+    assert come_cache(["--data", str(dataset), "--out", "s3://bucket/cache", *ARGS]) == 2
     err = capsys.readouterr().err
     assert "add --stage DIR" in err and "come-cache --upload DIR s3://bucket/cache" in err
 

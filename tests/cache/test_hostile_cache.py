@@ -203,9 +203,8 @@ def test_a_full_disk_shows_the_documented_message_on_a_real_tmpfs(tmpfs, fmt, ca
 def test_bad_counts_are_refused_before_out_is_created(dataset, tmp_path, capsys):
     out = tmp_path / "never"
     for flag, value in (("--batch-size", "0"), ("--workers", "-1"), ("--segment-length", "0")):
-        with pytest.raises(SystemExit) as exit_info:
-            come_cache([*FLAGS, flag, value, "--data", str(dataset), "--out", str(out)])
-        assert exit_info.value.code == 2 and "must be at least" in capsys.readouterr().err
+        assert come_cache([*FLAGS, flag, value, "--data", str(dataset), "--out", str(out)]) == 2
+        assert "must be at least" in capsys.readouterr().err
     with pytest.raises(ValueError, match="--batch-size must be at least 1"):
         build_cache(config(dataset, out, batch_size=0))
     with pytest.raises(ValueError, match="image size 0x0 is not a positive multiple"):

@@ -108,9 +108,9 @@ def test_resuming_with_another_merge_group_is_refused_naming_it(dataset, built):
 
 
 def test_the_command_line_takes_the_new_targets_and_their_group_and_refuses_an_unknown_one(dataset, tmp_path, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        come_cache(["--data", str(dataset), "--out", str(tmp_path / "c"), "--layer", "4", "--target", "smoothness"])
-    assert exit_info.value.code == 2 and "'smoothness'" in capsys.readouterr().err
+    assert come_cache(["--data", str(dataset), "--out", str(tmp_path / "c"), "--layer", "4", "--target",
+                       "smoothness"]) == 2
+    assert "'smoothness'" in capsys.readouterr().err
     assert come_cache(["--data", str(dataset), "--out", str(tmp_path / "c"), "--model", "vggt-tiny-synthetic",
                        "--layer", "4", "--target", "roughness", "merge_cost", "--merge-group", "2x2", "--image-size",
                        "56x70", "--segment-length", "4", "--workers", "0", "--device", "cpu", "--max-segments", "1"]) == 0

@@ -17,9 +17,7 @@ def test_default_config_is_the_shipped_tiny_yaml(tmp_path, monkeypatch):
 
 def test_missing_config_stops_before_any_work(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    with pytest.raises(SystemExit) as info:
-        main(["--config", "nowhere/tiny.yaml", "--out", str(tmp_path / "qs")])
-    assert info.value.code == 2
+    assert main(["--config", "nowhere/tiny.yaml", "--out", str(tmp_path / "qs")]) == 2
     assert "config nowhere/tiny.yaml not found: that file does not exist, and no shipped config has that name" in capsys.readouterr().err
     assert not (tmp_path / "qs").exists()
 

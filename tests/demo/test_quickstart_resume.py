@@ -91,7 +91,6 @@ def test_the_quick_start_refuses_scenes_of_other_options(tmp_path, capsys):
     (["--frames", "7"], "argument --frames: must be at least 8"),
 ])
 def test_bad_counts_stop_the_quick_start_before_any_work(tmp_path, capsys, flags, expected):
-    with pytest.raises(SystemExit) as info:
-        main(["--out", str(tmp_path / "qs"), *flags])
-    assert info.value.code == 2 and expected in capsys.readouterr().err
+    assert main(["--out", str(tmp_path / "qs"), *flags]) == 2
+    assert expected in capsys.readouterr().err
     assert not (tmp_path / "qs").exists()

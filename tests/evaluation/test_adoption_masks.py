@@ -73,10 +73,8 @@ def test_without_the_teacher_mask_and_bad_input(tmp_path, setup, capsys):
     assert Image.open(out / "f00.png").size == (3 * SIZE + 2 * 4, SIZE + LABEL_HEIGHT)
     assert main([*args, "--images", str(tmp_path / "nowhere")]) == 2
     assert "is not a folder" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exit_:
-        main([*args, "--images", str(folder), "--ratios", "1.5"])
-    assert exit_.value.code == 2 and "argument --ratios: merge ratio '1.5' is not a number in [0, 1]" in (
-        capsys.readouterr().err)
+    assert main([*args, "--images", str(folder), "--ratios", "1.5"]) == 2
+    assert "argument --ratios: merge ratio '1.5' is not a number in [0, 1]" in capsys.readouterr().err
     wrong = save_safetensors(ConfidencePredictor(32, 8), tmp_path / "w.safetensors", {"layer": 4})
     assert main([*args[:2], "--predictor", str(wrong), "--out", str(out), "--images", str(folder)]) == 2
     assert "reads 32-dim features, vggt-tiny has 96" in capsys.readouterr().err

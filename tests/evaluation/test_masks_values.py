@@ -10,10 +10,10 @@ from come_distill.evaluation.masks_cli import main
 @pytest.mark.parametrize("length", ["0", "-2"])
 def test_a_segment_length_below_one_is_refused(tmp_path, capsys, length):
     (tmp_path / "frames").mkdir()
-    with pytest.raises(SystemExit) as exit_:  # refused by the parser (common.cli.count), with its usage
-        main(["--model", "vggt-tiny-synthetic", "--predictor", str(tmp_path / "p.safetensors"), "--images",
-              str(tmp_path / "frames"), "--out", str(tmp_path / "out"), f"--segment-length={length}"])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert exit_.value.code == 2 and err[-1] == (
-        f"come-masks: error: argument --segment-length: must be at least 1, got {length}")
+    code = main(["--model", "vggt-tiny-synthetic", "--predictor", str(tmp_path / "p.safetensors"), "--images",
+                 str(tmp_path / "frames"), "--out", str(tmp_path / "out"), f"--segment-length={length}"])
+    err = capsys.readouterr().err.strip().splitlines()  # refused by the parser (common.cli.count), in two lines
+    assert code == 2 and err == [
+        f"come-masks: error: argument --segment-length: must be at least 1, got {length} (come-masks --help lists "
+        "the flags)", "(come-masks: run with --debug or COME_DEBUG=1 to see the traceback)"]
     assert not (tmp_path / "out").exists()

@@ -151,9 +151,5 @@ def test_not_a_safetensors_predictor(tmp_path):
 def test_cli_exit_codes(tmp_path, lightning_ckpt, capsys):
     assert main([str(tmp_path / "missing.ckpt"), "--out", str(tmp_path)]) == 2
     assert "not found" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exit_info:
-        main([str(lightning_ckpt), "--format", "tflite", "--out", str(tmp_path)])
-    assert exit_info.value.code == 2
-    with pytest.raises(SystemExit) as exit_info:
-        main([str(lightning_ckpt)])
-    assert exit_info.value.code == 2
+    assert main([str(lightning_ckpt), "--format", "tflite", "--out", str(tmp_path)]) == 2
+    assert main([str(lightning_ckpt)]) == 2

@@ -53,6 +53,5 @@ def test_a_teacher_of_another_width_is_refused(unrecorded, tmp_path, capsys):
 
 
 def test_a_teacher_checkpoint_alone_is_a_usage_error(unrecorded, tmp_path, capsys):
-    with pytest.raises(SystemExit) as exit_:
-        main([str(unrecorded), "--teacher-checkpoint", "w.safetensors", "--out", str(tmp_path / "o")])
-    assert exit_.value.code == 2 and "--teacher-checkpoint needs --teacher" in capsys.readouterr().err
+    assert main([str(unrecorded), "--teacher-checkpoint", "w.safetensors", "--out", str(tmp_path / "o")]) == 2
+    assert "--teacher-checkpoint needs --teacher" in capsys.readouterr().err
