@@ -808,6 +808,11 @@ MUTANTS = (
            "",
            ("tests/training/test_hostile_training.py::test_a_caller_with_its_own_argv_gets_no_lightning_noise",),
            "come-quickstart and every sweep worker print LightningCLI's warning about args and sys.argv"),
+    Mutant("bad-flags-with-the-usage-block", "come_distill/common/cli.py",
+           'raise UsageError(f"{message} ({self.prog} --help lists the flags)")',
+           "super().error(message, *args, **kwargs)  # type: ignore[misc]",
+           ("tests/common/test_hostile_cli_errors.py::test_a_bad_flag_is_two_lines_without_the_usage_block",),
+           "a bad flag prints argparse's usage block and its own line, not the commands' two lines"),
 )
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import subprocess
 import sys
 
@@ -65,3 +66,23 @@ def test_warnings_are_one_line_named_after_the_command_and_python_s_on_debug(deb
                          "prog: warning: RuntimeWarning: a library's own"]
     else:  # Python's own format: where it was raised, and the source line
         assert shown[0] == "<string>:5: UserWarning: the predictor records no teacher" and len(shown) == 3
+
+
+COMMANDS = {
+    "come-cache": ("come_distill.cache.cli", ["--no-such-flag"]),
+    "come-export": ("come_distill.export.cli", ["p.safetensors", "--out", "o", "--format", "tflite"]),
+    "come-accelerate": ("come_distill.accelerate.cli", ["--no-such-flag"]),
+    "come-masks": ("come_distill.evaluation.masks_cli", ["--no-such-flag"]),
+    "come-quickstart": ("come_distill.demo.quickstart", ["--envs", "0"]),
+    "come-sweep": ("come_distill.sweep.cli", ["--seeds", "x"]),
+}
+
+
+@pytest.mark.parametrize("prog", list(COMMANDS))
+def test_a_bad_flag_is_two_lines_without_the_usage_block(prog, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    module, argv = COMMANDS[prog]
+    assert importlib.import_module(module).main(argv) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 2 and lines[0].startswith(f"{prog}: error: ") and "usage:" not in lines[0], lines
+    assert lines[0].endswith(f"({prog} --help lists the flags)") and not list(tmp_path.iterdir())
