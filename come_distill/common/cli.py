@@ -27,7 +27,8 @@ from come_distill.common.errors import DEBUG_ENV, DEBUG_FLAG, UsageError
 from come_distill.common.values import check_ratio
 
 __all__ = [
-    "REMOVED_IN", "BadValue", "CommandParser", "TwoLineErrors", "add_debug", "add_flags", "count", "device", "field_default", "flag", "flag_field",
+    "REMOVED_IN", "BadValue", "CommandParser", "TwoLineErrors", "add_debug", "add_flags", "count", "device",
+    "field_default", "flag", "flag_field",
     "flag_name", "format_group", "format_image_size", "group", "groups", "image_size", "layer", "layers", "layout",
     "on_off", "parse_group", "parse_image_size", "parse_ratio", "parse_seed", "ratios", "renamed", "seed", "seeds",
     "settings_from", "unique", "upgrade_argv",

@@ -77,6 +77,8 @@ def _main(argv: list[str]) -> int:
                         "(default: the preset's)")
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     args = parser.parse_args(argv)
+    if args.teacher_checkpoint and not args.teacher:
+        parser.error("--teacher-checkpoint needs --teacher")
     checkpoint = resolve_predictor(args.checkpoint)
     inputs = {"checkpoint": checkpoint, "--iou-table": args.iou_table}
     check_output(args.out, "--out", inputs, shallow=inputs, nested=inputs, writes=WRITES[args.format])
@@ -84,8 +86,6 @@ def _main(argv: list[str]) -> int:
     if args.teacher:
         teacher = build_teacher(args.teacher, args.teacher_checkpoint, [record.target or DEFAULT_TARGET])
         record = with_teacher(record, teacher, str(args.checkpoint))
-    elif args.teacher_checkpoint:
-        parser.error("--teacher-checkpoint needs --teacher")
     table = args.iou_table.read_text().strip() if args.iou_table else None
     print(export(model, record, args.format, args.out, table))
     return 0

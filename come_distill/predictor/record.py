@@ -171,6 +171,11 @@ class PredictorRecord:
                                                   "lr", "weight_decay", "max_steps")})
 
     @classmethod
+    def of_teacher(cls, teacher: Teacher) -> PredictorRecord:
+        """What a teacher's own features are: its provenance and their width (what a predictor for it records)."""
+        return cls(Provenance.of_teacher(teacher), feature_dim=teacher.feature_dim)
+
+    @classmethod
     def from_info(cls, info: Mapping[str, Any], feature_dim: int | None = None,
                   fmt: str | None = None) -> PredictorRecord:
         """Inverse of :meth:`to_info` (keys an older file lacks are None)."""
@@ -258,7 +263,7 @@ def check_teacher(record: PredictorRecord, teacher: Teacher, predictor: str, fla
     network config or weights. ``flag`` is the command's override option; ``allow``: the user passed it."""
     hint = f", or pass {flag} to use it with this teacher on purpose" if flag else ""
     return check_match(
-        record, PredictorRecord(Provenance.of_teacher(teacher), feature_dim=teacher.feature_dim), TEACHER_FIELDS,
+        record, PredictorRecord.of_teacher(teacher), TEACHER_FIELDS,
         subject=f"the predictor {predictor} was trained on another teacher than {teacher.name}",
         context=f"the predictor {predictor} with the teacher {teacher.name}", names=("predictor", "teacher"), fix=f"pass the teacher it was trained on (--model, --checkpoint){hint}",
         allow=flag if allow else None,
@@ -269,12 +274,11 @@ def with_teacher(record: PredictorRecord, teacher: Teacher, predictor: str) -> P
     """``record`` with the fields of ``teacher``'s provenance it does not record filled in: for a file written
     without them (the released Co-Me checkpoints, older exports), whose teacher its user knows. Refused where the
     record names another teacher, network config, weights or feature width: nothing is overwritten."""
-    actual = PredictorRecord(Provenance.of_teacher(teacher), feature_dim=teacher.feature_dim)
+    actual = PredictorRecord.of_teacher(teacher)
     found = compare(record, actual, (*TEACHER_FIELDS, "feature_dim"))
     if found.differ:
         raise UsageError(f"the predictor {predictor} records another teacher than {teacher.name} "
                          f"({'; '.join(found.describe(('predictor', 'teacher')))}); nothing was written")
-    known = Provenance.of_teacher(teacher).to_json()
     filled = {k: v for k, v in record.provenance.to_json().items() if v is not None}
-    return dataclasses.replace(record, provenance=Provenance(**{**known, **filled}),
-                               feature_dim=record.feature_dim or teacher.feature_dim)
+    return dataclasses.replace(record, provenance=Provenance(**{**actual.provenance.to_json(), **filled}),
+                               feature_dim=record.feature_dim or actual.feature_dim)

@@ -13,9 +13,9 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-from dataclasses import replace
 import shlex
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -113,10 +113,10 @@ def _console_table(
     return format_table(rows, ratios)
 
 
-def report_sweep(out: Path, spec: dict[str, Any], outcomes: list[Outcome], downstream: bool = False) -> int:
+def report_sweep(out: Path, spec: dict[str, Any], outcomes: list[Outcome]) -> int:
     """Evaluate at every group, add the baselines and write every output; 1 when a run did not finish.
 
-    `downstream`: also each run through come-accelerate at p = 0.5 (sweep/downstream.py).
+    `spec["downstream"]`: also each run through come-accelerate at p = 0.5 (sweep/downstream.py).
     """
     finished = [o for o in outcomes if o.result is not None]
     failed = [o for o in outcomes if o.result is None]
@@ -140,7 +140,7 @@ def report_sweep(out: Path, spec: dict[str, Any], outcomes: list[Outcome], downs
         if key := numeric_key(spec["grid"]):
             outputs.append(value_figure_name(key))
             plot_iou_vs_value(out / outputs[-1], title, entries, baselines, key, names, ratios)
-        if downstream:
+        if spec.get("downstream"):
             add_downstream(out, entries)
         for name in names:
             print(f"\n{title}, group {name}, {SPLIT} split (means)\n{_console_table(entries, baselines, name, ratios)}")
@@ -185,7 +185,7 @@ def _run(argv: list[str]) -> int:
              "downstream": args.downstream}
     (out / SWEEP_FILE).write_text(json.dumps({"spec": saved, "runs": [r.to_json() for r in runs]}, indent=1))
     outcomes = {o.run.name: o for o in [*finished, *execute(todo, args.jobs)]}
-    return report_sweep(out, saved, [outcomes[run.name] for run in runs], args.downstream)
+    return report_sweep(out, saved, [outcomes[run.name] for run in runs])
 
 
 def _evaluate(argv: list[str]) -> int:
@@ -219,7 +219,7 @@ def _evaluate(argv: list[str]) -> int:
             outcomes.append(Outcome(run, "failed", None, run.dir / LOG, message))
         else:
             outcomes.append(Outcome(run, "skipped", result, run.dir / LOG))
-    return report_sweep(args.sweep, spec, outcomes, spec["downstream"])
+    return report_sweep(args.sweep, spec, outcomes)
 
 
 def _baselines(argv: list[str]) -> int:

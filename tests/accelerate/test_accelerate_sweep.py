@@ -50,8 +50,8 @@ def sweep(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Outcome]
     downstream.save_figure = lambda fig, path, sidecar: (figures.append(sidecar), save(fig, path, sidecar))
     try:
         spec = {"grid": {"model.latent_dim": ["trained", "untrained"]}, "seeds": [0], "eval_groups": [],
-                "ratios": [0.5]}
-        assert cli.report_sweep(root / "out", spec, outcomes, downstream=True) == 0
+                "ratios": [0.5], "downstream": True}
+        assert cli.report_sweep(root / "out", spec, outcomes) == 0
     finally:
         downstream.save_figure = save
     return root / "out", outcomes, figures
